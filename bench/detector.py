@@ -1,6 +1,7 @@
 """Detector quality on held-out twin scenes: box and mask mAP@0.5, precision and recall per class.
 
-The demo model (``services/vision/models/berry-seg-demo.onnx``) is run through the same
+Two sets, each written as a section of ``bench/results/detector.md``: the main cameras' and the
+in-palm camera's. The demo model (``services/vision/models/berry-seg-demo.onnx``) is run through the same
 :class:`OnnxDetector` the service uses, on random bush scenes (D415) and random top-down flower
 benches (ZED2) whose seeds training never draws (``EVAL_SEED_BASE`` on), and set beside the
 thesis's Berr-YOLO (YOLOv8n-seg on real berries) and FLOLO (YOLOv5l on real flowers). Matching is
@@ -9,7 +10,16 @@ positive for berries and a miss for its flower. Targets with fewer than ``MIN_VI
 pixels are "ignore" regions: a detection on one is neither a true nor a false positive, and
 missing one costs nothing.
 
+The palm set: the in-palm camera (471x345) at the pre-grasp point of one berry per view
+(``tools.detector_data.palm_view_pose``: the ``field`` profile's hand-eye and arm errors, half the
+views tilted within the crop's approach cone, half moved sideways by up to its ``recentre_max_m``),
+on held-out palm scenes (seeds from ``EVAL_SEED_BASE``), for the palm model
+(``berry-palm-demo.onnx``) and, beside it, the demo model it replaces on that camera. "Target
+found" is the share of views whose aimed-at berry is visible (at least ``MIN_VISIBLE_PX``) and is
+matched (box IoU >= 0.5) by a detection at the service's conf: what re-centre needs.
+
     python -m bench.detector [--scenes 40] [--flower-scenes 20] [--views 2] [--model PATH]
+                             [--palm-scenes 60] [--palm-views 2] [--palm-model PATH]
 """
 
 from __future__ import annotations
@@ -26,8 +36,9 @@ ROOT = Path(__file__).resolve().parents[1]
 from services.integration.tables import machine, write_section
 from services.vision.detector import OnnxDetector
 from services.vision.metrics import Accumulator, box_iou, mask_iou, match
-from services.vision.settings import DEMO_MODEL
-from tools.detector_data import MIN_VISIBLE_PX, SCENE_CAMERAS, render_view
+from services.vision.settings import DEMO_MODEL, PALM_MODEL
+from tools.detector_data import (MIN_VISIBLE_PX, PALM_CROP, PALM_ERROR_PROFILE, PALM_GRID_SHARE, PALM_OFFSET_SHARE,
+                                 PALM_TILTED_SHARE, SCENE_CAMERAS, palm_crop, render_view, target_found)
 
 #: Seeds at and above this are never used for training (tools/train_detector.py).
 EVAL_SEED_BASE = 10_000_000
@@ -102,6 +113,88 @@ def evaluate(model: Path, scenes: int, views: int, flower_scenes: int = 0, threa
             "size_mb": model.stat().st_size / 1e6, "input_hw": det.info.input_hw}
 
 
+#: The palm set's subsets: every view, the views at the field profile's errors alone, and those
+#: moved sideways as well (by up to the crop's re-centre range).
+PALM_SUBSETS = {"all": lambda m: True, "field errors only": lambda m: m["offset_m"] == 0.0,
+                "moved sideways up to recentre_max_m": lambda m: m["offset_m"] > 0.0}
+
+
+def palm_views(scenes: int, views: int) -> list:
+    """The held-out palm views: ``views`` per scene, scene seeds from EVAL_SEED_BASE."""
+    return [render_view(EVAL_SEED_BASE + s, v, "palm") for s in range(scenes) for v in range(views)]
+
+
+def evaluate_palm(model: Path, views: list, threads: int = 2) -> dict:
+    """Scores of ``model`` on the palm ``views``, per subset (:data:`PALM_SUBSETS`): blackberry box
+    and mask mAP@0.5, P and R at the service's conf, the target-found share; inference ms."""
+    det = OnnxDetector(model, conf=MAP_CONF, iou=0.45, max_det=100, threads=threads)
+    berry = next(c for c, n in det.info.names.items() if n == "blackberry")
+    results = [(det.detect(v.rgb), v) for v in views]
+    infer_ms = [res.timings_ms["inference"] for res, _ in results]
+    subsets = {}
+    for name, keep in PALM_SUBSETS.items():
+        sc = {berry: ClassScore()}
+        found = [target_found(v, res.boxes, res.scores, OPERATING_CONF, IOU_MATCH) for res, v in results if keep(v.meta)]
+        for res, v in results:
+            if keep(v.meta):
+                score_view(sc, res, v)
+        graded = [f for f in found if f is not None]
+        subsets[name] = {**sc[berry].summary(), "views": len(found), "target_visible": len(graded),
+                         "target_found": int(sum(graded))}
+    return {"subsets": subsets, "infer_ms_median": float(np.median(infer_ms)),
+            "infer_ms_p95": float(np.percentile(infer_ms, 95)), "size_mb": model.stat().st_size / 1e6,
+            "input_hw": det.info.input_hw, "n_views": len(views)}
+
+
+def palm_report(runs: dict[str, dict], args, run_s: float) -> str:
+    """The palm section: one row per model and subset."""
+    rows = []
+    for model_name, r in runs.items():
+        for sub, c in r["subsets"].items():
+            if not c["views"]:
+                continue
+            rows.append(f"| `{model_name}` | {sub} | {c['views']} | {c['n']} | {c['box_map']:.3f} | {c['mask_map']:.3f} | "
+                        f"{c['box_p']:.3f} | {c['box_r']:.3f} | {c['target_found']}/{c['target_visible']} "
+                        f"({c['target_found'] / max(c['target_visible'], 1) * 100:.1f} %) |")
+    timing = "; ".join(f"`{m}` {r['size_mb']:.2f} MB, input {r['input_hw'][1]}x{r['input_hw'][0]}, inference median "
+                       f"{r['infer_ms_median']:.1f} ms, p95 {r['infer_ms_p95']:.1f} ms" for m, r in runs.items())
+    n = next(iter(runs.values()))["n_views"]
+    harvest, item_length_m = palm_crop()
+    from services.motion.planning import TOLERANCE_EXTRA_STANDOFFS_M
+
+    extra_mm = ", ".join(f"{e * 1000:.0f}" for e in TOLERANCE_EXTRA_STANDOFFS_M)
+    return "\n".join([
+        "## Detector on the in-palm camera (held-out palm renders at the pre-grasp point)",
+        "",
+        f"`bench/detector.py`: {n} renders of the in-palm camera (471x345, RGB) at the pre-grasp point of one "
+        f"berry each, {args.palm_views} views (berries, poses) of each of {args.palm_scenes} held-out scenes "
+        f"({PALM_GRID_SHARE:.0%} thesis-grid cells, the rest random bushes), seeds from {EVAL_SEED_BASE} (never used "
+        f"in training). The tool stands where the `{PALM_CROP}` sequence ends its approach: the grasp pose estimated "
+        f"through the `{PALM_ERROR_PROFILE}` profile's hand-eye residual and depth-scale error, any roll, "
+        f"{PALM_TILTED_SHARE:.0%} of the views tilted by up to the crop's approach cone "
+        f"({np.degrees(harvest.approach_cone_rad):.0f} deg), backed off by the item length "
+        f"({item_length_m * 1000:.0f} mm) plus one of the tolerance search's extra stand-offs ({extra_mm} mm), one arm "
+        f"motion's error; {PALM_OFFSET_SHARE:.0%} of the views also moved sideways by up to the crop's "
+        f"`recentre_max_m` ({harvest.recentre_max_m * 1000:.0f} mm), standing for pose-estimate errors the profile "
+        "does not model. Berries only; n berries counts those with at least "
+        f"{MIN_VISIBLE_PX} visible pixels. mAP@0.5 from conf {MAP_CONF}; P, R and target found at the service's conf "
+        f"{OPERATING_CONF}. Target found: the aimed-at berry visible and matched by a detection at box IoU "
+        f"{IOU_MATCH} (views where a leaf hides it are left out). {timing}; n {n} each, on 2 threads. "
+        f"Machine: {machine()}.",
+        "",
+        "| model | subset | n views | n berries | box mAP@0.5 | mask mAP@0.5 | P (box) | R (box) | target found |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        "The demo model is the one the in-palm camera used before (it fragments the close-up into drupelet-sized "
+        "boxes); the vision service now runs the palm model on that camera (`camera_models` in "
+        "`deploy/config/vision.yaml`). These are twin renders, the same renderer the model was trained on: no "
+        "motion blur, no real drupelet texture, no wet or dusty lens, so the target-found share is the twin's, not a "
+        "field figure (the thesis's re-centre detection on the real cell was 62.9 %, Table 8.1). "
+        f"Run time {run_s:.0f} s.",
+    ])
+
+
 def report(r: dict, args, run_s: float) -> str:
     pc = r["per_class"]
     rows = []
@@ -154,11 +247,18 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", type=int, default=40, help="held-out bush scenes")
     p.add_argument("--flower-scenes", type=int, default=20, help="held-out flower-bench scenes")
     p.add_argument("--views", type=int, default=2)
+    p.add_argument("--palm-model", type=Path, default=PALM_MODEL)
+    p.add_argument("--palm-scenes", type=int, default=60, help="held-out palm scenes")
+    p.add_argument("--palm-views", type=int, default=2, help="palm views (berries, poses) per scene")
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)
     t0 = time.time()
     r = evaluate(args.model, args.scenes, args.views, args.flower_scenes)
     text = report(r, args, time.time() - t0)
+    t1 = time.time()
+    views = palm_views(args.palm_scenes, args.palm_views)
+    runs = {m.name: evaluate_palm(m, views) for m in (args.palm_model, args.model)}
+    text += "\n\n" + palm_report(runs, args, time.time() - t1)
     print(text)
     if not args.no_write:
         write_section("detector", text)

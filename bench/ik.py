@@ -8,7 +8,13 @@ orientation < 1 degree, within the joint limits. The references start from one s
 our database ranks nearest (and, for modern_robotics, also the home configuration); ours tries
 its 10 nearest at once (and 150 more for the few it misses). BLAS runs one thread for all.
 
-Run: ``python bench/ik.py [--n 1000]``; writes ``bench/results/ik.md`` via bench.collect.
+With ``--profile NAME|FILE`` (a twin error profile, read by :func:`services.twin.errors.load_profile`
+as ``harvest bench`` reads it) it measures instead where the tool lands on each profile beside
+``ideal``: the nominal model's IK solution goes over the wire (0.01 degree, as the driver sends it)
+and the arm puts the tool where the twin's arm error model (:class:`services.twin.errors.ArmError`,
+a fresh per-motion offset per target) moves the nominal FK pose of those joints.
+
+Run: ``python bench/ik.py [--n 1000] [--profile field]``; writes ``bench/results/ik.md``.
 """
 
 from __future__ import annotations
@@ -22,20 +28,28 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import math
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from services.integration.tables import machine, write_section
+from services.integration.result_parts import applied_parameters, beside_ideal, profile_label, write_part
+from services.integration.tables import machine
 from services.motion import load_robot
+from services.motion import protocol as wire
+from services.motion.drivers import DEGREE_DIGITS
 from services.motion.ik import SeedDatabase
+from services.twin.errors import ArmError, ErrorProfile, ProfileError
 
 ROOT = Path(__file__).resolve().parent.parent
 
 POS_TOL_M = 1e-3
 ORI_TOL_RAD = math.radians(1.0)
+HEADING = "## IK (motion)"
+#: The profile parameters the landing error applies (the arm's absolute error).
+ARM_PARAMETERS = ("arm_repeatability_m", "arm_sporadic_rate", "arm_sporadic_min_m", "arm_sporadic_max_m")
 
 
 def pose_error(T: np.ndarray, T_goal: np.ndarray) -> tuple[float, float]:
@@ -129,6 +143,69 @@ def bench_rtb(robot, targets, seeds):
     return summarise("roboticstoolbox ets.ik_LM (compiled, 1 seed: our nearest, limits)", times, ok, cpu), ""
 
 
+def wire_joints(q) -> np.ndarray:
+    """The joints (rad) the arm is sent for ``q`` (rad): degrees rounded to 1e-6 and truncated to
+    the wire's 0.01 degree, as :meth:`services.motion.drivers.MyCobotDriver.send_joints` sends them."""
+    return np.radians([wire.quantise_deg(round(math.degrees(float(v)), DEGREE_DIGITS)) for v in q])
+
+
+def landing_errors(robot, targets, profile: ErrorProfile, seed: int) -> dict:
+    """Where the tool lands for each target: the nominal model's IK solution, sent over the wire,
+    its nominal FK pose moved by the twin's arm error under ``profile`` (one motion per target,
+    generator seeded by ``seed``). Position errors in mm, orientation errors in degrees."""
+    arm = ArmError(profile, seed=seed)
+    pos, ang, unsolved = [], [], 0
+    for T in targets:
+        res = robot.ik(T, free_roll=False)
+        if not res.ok:
+            unsolved += 1
+            continue
+        arm.motion_started()
+        pe, oe = pose_error(arm.apply(robot.fk(wire_joints(res.q))), T)
+        pos.append(1e3 * pe)
+        ang.append(math.degrees(oe))
+    return {"n": len(targets), "unsolved": unsolved, "pos_mm": np.array(pos), "ang_deg": np.array(ang)}
+
+
+def landing_table(robot, targets, profiles: list[ErrorProfile], seed: int) -> str:
+    """The landing-error distributions of each profile side by side on the same targets."""
+    t0 = time.perf_counter()
+    rows = [landing_errors(robot, targets, p, seed) for p in profiles]
+    other = profiles[-1]
+    names = " beside ".join(f"`{p.name}`" for p in profiles[::-1])
+
+    def row(label, cell):
+        return f"| {label} | " + " | ".join(cell(r) for r in rows) + " |"
+
+    def pct(v, q):
+        return float(np.percentile(v, q)) if v.size else float("nan")
+
+    lines = [
+        f"### Where the tool lands, twin profile {names} (`python bench/ik.py --profile {other.name}`)",
+        "",
+        f"The same {len(targets)} targets as above (seed {seed}): our IK on the nominal model, the joints sent "
+        "over the wire (0.01 deg), the tool where the twin's arm error model under each profile moves the nominal "
+        "FK pose of those joints (one motion per target). Profiles: " + ", ".join(profile_label(p) for p in profiles)
+        + f". Machine: {machine()}; load average {os.getloadavg()[0]:.1f} at the end; "
+        f"{time.perf_counter() - t0:.0f} s wall.",
+        "",
+        "| figure | " + " | ".join(f"`{p.name}`" for p in profiles) + " |",
+        "|---|" + "---|" * len(profiles),
+        row("targets (IK unsolved)", lambda r: f"{r['n']} ({r['unsolved']})"),
+        row("**position error: median / p95 / max (mm)**",
+            lambda r: f"**{pct(r['pos_mm'], 50):.3f} / {pct(r['pos_mm'], 95):.3f} / {pct(r['pos_mm'], 100):.3f}**"),
+        row("landed within 1 mm", lambda r: f"{100 * float(np.mean(r['pos_mm'] < 1.0)):.1f} %"),
+        row("orientation error: median / p95 (deg)",
+            lambda r: f"{pct(r['ang_deg'], 50):.4f} / {pct(r['ang_deg'], 95):.4f}"),
+        "",
+        applied_parameters(other, ARM_PARAMETERS) + " No profile sets kinematic parameter errors (joint zero offsets, link "
+        "lengths), encoder resolution beyond the wire's or backlash: Elephant publishes the repeatability only "
+        "(services/twin/README.md), so the twin's arm error is task-space and perturbs position only; the "
+        "orientation error is the solver's and the wire's on every profile.",
+    ]
+    return "\n".join(lines)
+
+
 def bench_database(robot, reps: int = 3):
     with tempfile.TemporaryDirectory() as tmp:
         old = os.environ.get("HARVEST_CACHE_DIR")
@@ -159,9 +236,22 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=1000, help="targets")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument("--profile", help="twin error profile (a name under deploy/twin/profiles/ or a YAML file): "
+                                      "where the tool lands on it beside ideal, instead of the solver comparison")
     args = ap.parse_args(argv)
 
     robot = load_robot(ROOT / "deploy" / "robots" / "mycobot_pro_320.yaml")
+    if args.profile:
+        try:
+            profiles = beside_ideal(args.profile)
+        except ProfileError as exc:
+            print(f"bench/ik.py: {exc}", file=sys.stderr)
+            return 2
+        text = landing_table(robot, make_targets(robot, args.n, args.seed), profiles, args.seed)
+        print(text)
+        if not args.no_write:
+            write_part("ik", HEADING, f"profile-{profiles[-1].name}", text)
+        return 0
     build_s, load_s = bench_database(robot)
     robot.solver  # load the cached database outside the timed loop
     targets = make_targets(robot, args.n, args.seed)
@@ -177,8 +267,6 @@ def main(argv=None) -> int:
     speedup = ref["median_ms"] / ours["median_ms"]
     speedup_home = rows[2]["median_ms"] / ours["median_ms"]
     lines = [
-        "## IK (motion)",
-        "",
         f"Machine: {machine()}. {args.n} targets: tool poses of random collision-free configurations",
         "of the MyCobot Pro 320 description (all reachable). Success = position < 1 mm and orientation",
         "< 1 deg (ours also within limits and collision-free, checked). One process, same targets; the",
@@ -207,7 +295,7 @@ def main(argv=None) -> int:
     text = "\n".join(lines)
     print(text)
     if not args.no_write:
-        write_section("ik", text)
+        write_part("ik", HEADING, "bench", text)
     return 0
 
 

@@ -12,6 +12,7 @@ Run: ``python bench/orchestrator.py [--picks 200] [--cell-demos 2]``.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -127,6 +128,7 @@ def main() -> int:
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
     rows = []
+    perception: list[float] = []
     with tempfile.TemporaryDirectory() as d1, tempfile.TemporaryDirectory() as d2, \
             tempfile.TemporaryDirectory() as d3:
         runs = [("FakeBus (in memory, real codec)", on_fake_bus, d1, args.picks),
@@ -140,6 +142,7 @@ def main() -> int:
                 series = [(name, [o.total_ms for o in got]),
                           ("real cell, the orchestrator's own part (outside its queries)",
                            [o.orchestrator_ms for o in got])]
+                perception = [o.perception_ms for o in got]
             for label, ms in series:
                 rows.append((label, statistics.median(ms), percentile(ms, 0.95), len(ms)))
                 print(f"{label}: median {rows[-1][1]:.2f} ms, p95 {rows[-1][2]:.2f} ms, n {rows[-1][3]}")
@@ -156,7 +159,8 @@ def main() -> int:
         "The real cell: `harvest demo` (twin, vision, pose, motion, gripper and orchestrator as separate "
         "processes on a loopback router; the MyCobot and board protocols over pseudo-terminals): each "
         "picked berry's wall time minus the arm motion, gripper (inflation, release) and planning time "
-        "that the motion and gripper services report in their replies. What remains is the "
+        "that the motion and gripper services report in their replies, and the in-palm camera's capture "
+        "and detection that vision reports for the re-centre (its median beside the table). What remains is the "
         "orchestrator's sequencing, guards, SQLite records and events, the bus round trips, and the "
         "services' own checks around each command (e.g. the joint read before an execution); the "
         "orchestrator's own part is the pick's wall time minus all the time it spent waiting on queries.",
@@ -166,7 +170,11 @@ def main() -> int:
     ]
     for name, med, p95, n in rows:
         md.append(f"| {name} | {med:.2f} | {p95:.2f} | {n} | {'yes' if med <= BUDGET_MS else 'NO'} |")
-    md += ["", f"Machine: {machine()}. {time.strftime('%Y-%m-%d')}."]
+    if perception:
+        md += ["", f"In-palm camera capture and detection per real-cell pick (vision's reported time, not in the "
+                   f"overhead): median {statistics.median(perception):.1f} ms, p95 {percentile(perception, 0.95):.1f} "
+                   f"ms, n {len(perception)}."]
+    md += ["", f"Machine: {machine()}; load average {os.getloadavg()[0]:.1f} at the end. {time.strftime('%Y-%m-%d')}."]
     if not args.no_write:
         print(f"wrote {write_section('orchestrator', chr(10).join(md))}")
     return 0 if all(r[1] <= BUDGET_MS for r in rows) else 1

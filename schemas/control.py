@@ -70,13 +70,14 @@ Score = Literal[0, 1, 2]
 @register("harvest.RunEvent", 1)
 class RunEvent(Message):
     """One step of a harvest run as it happens. ``score`` is the task-based score
-    (2 Complete, 1 Partial, 0 Unsatisfactory) when the step is a scored sub-task."""
+    (2 Complete, 1 Partial, 0 Unsatisfactory) when the step is a scored sub-task; a step the cell
+    could not perform (re-centre with no in-palm camera) is ``not_performed`` with no score."""
 
     header: Header
     run_id: str
     target_id: str = ""
     step: str
-    outcome: Literal["started", "complete", "partial", "failed", "skipped", "aborted", "info"]
+    outcome: Literal["started", "complete", "partial", "failed", "not_performed", "skipped", "aborted", "info"]
     score: Score | None = None
     detail: str = Field("", max_length=4096)
     data: dict[str, Any] = Field(default_factory=dict)

@@ -114,6 +114,16 @@ class PlanRequest(Message):
     #: The goal's roll about the tool z axis matters even for an axisymmetric tool: the goal puts
     #: a further tool frame off that axis (the flower cutter beside the tube) where it is meant.
     fixed_roll: bool = False
+    #: The tool frame ``T_base_goal`` and ``T_base_slide`` are poses of: "" the planning tool; else
+    #: a further frame of the arm's description (its ``tools:``, e.g. ``cutter``), which the motion
+    #: service, which loaded the description, turns into the planning tool's goal (no other
+    #: service reads the frame's offset). The reply's ``T_base_grasp`` is then that frame's pose too.
+    tool_frame: str = Field("", max_length=64)
+    #: For an approach: the goal (metres, base frame) of the ingestion that will follow it, when
+    #: that is not ``T_base_goal`` itself (the flower cutter slides from its pre-cut pose onto the
+    #: stem): the approach then ends only where that slide plans, clear of singularities, so a goal
+    #: whose slide cannot be planned is refused before the arm moves. Nothing is executed or kept.
+    T_base_slide: Transform | None = None
 
 
 @register("harvest.PlanResult", 1)
@@ -131,8 +141,8 @@ class PlanResult(Message):
     waypoints: ndarray(np.float64, (None, None), finite=True) | None = None
     planning_ms: float = 0.0
     #: For an approach: the angle (rad) between the tool z it ends with and the requested T's
-    #: (0 when aligned), and the grasp pose T (metres, base frame) it ends aligned to, which the
-    #: ingestion and the detach then keep.
+    #: (0 when aligned), and the grasp pose T (metres, base frame; of the request's ``tool_frame``)
+    #: it ends aligned to, which the ingestion and the detach then keep.
     approach_deviation_rad: float = Field(0.0, ge=0.0, le=3.141592653589793)
     T_base_grasp: Transform | None = None
 

@@ -81,6 +81,10 @@ class FlowerTruth(BaseModel):
     cut_point: Vec3
     diameter_m: float
     cut_depth_m: float
+    #: How far (m) its true calyx base lies below the research's regression line of calyx height
+    #: on diameter (Table 6.1) at its diameter (negative: above it); 0 in a twin without the
+    #: per-flower calyx scatter (the ``ideal`` profile).
+    calyx_offset_m: float = 0.0
     #: What the cutter did to it (services.twin.flower_cutting): ``on_bench``; ``held`` in the
     #: closed jaws after a cut; then ``disposed`` in the punnet or ``dropped`` elsewhere.
     state: Literal["on_bench", "held", "disposed", "dropped"] = "on_bench"

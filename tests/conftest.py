@@ -11,14 +11,25 @@ depth markers: every test is marked by the folder it lives in.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-from services.common.bus import Bus
-from services.common.config import BusSettings
-from services.common.fakebus import FakeBus, FakeNetwork
-from services.common.router import free_tcp_endpoint, open_router
+# One BLAS thread and one OpenMP thread (Open3D's) for the tests and the service processes they
+# start, set before anything imports numpy: on two shared cores the extra threads spin against
+# each other and against the cell's other processes, and small matrix products run up to 3x
+# slower (one conformance test's mask decoding: 5.4 s against 1.9 s on one thread, same load).
+# bench/approach.py and bench/ik.py set the same; bench/results/pose.md was run so. An explicit
+# setting in the environment stands.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+# The project's modules import numpy: after the thread settings.
+from services.common.bus import Bus  # noqa: E402
+from services.common.config import BusSettings  # noqa: E402
+from services.common.fakebus import FakeBus, FakeNetwork  # noqa: E402
+from services.common.router import free_tcp_endpoint, open_router  # noqa: E402
 
 DEPTHS = ("pure", "bus", "emulator", "cell")
 _TESTS = Path(__file__).resolve().parent

@@ -1,15 +1,18 @@
 """Twin renders as detector training and evaluation data (no torch needed here).
 
 A *scene* is a scene kind (``bush``: berries, leaves, canes before the D415; ``flowers``: the
-top-down bench of pansies, snapdragons and marigolds under the ZED2) and a seed; each of its
+top-down bench of pansies, snapdragons and marigolds under the ZED2; ``palm``: a bush or a
+thesis-grid cell seen by the in-palm camera at the pre-grasp point) and a seed; each of its
 *views* jitters the kind's fixed camera by a few centimetres and re-renders with its own lighting
-and noise seed (view 0 is the camera as mounted). Ground truth comes from the renderer:
-per-instance visible masks, boxes and class ids (:data:`services.twin.scene.CLASS_IDS`).
+and noise seed (view 0 is the camera as mounted). A ``palm`` view instead picks one berry and puts
+the tool where the sequence ends its approach to it (:func:`palm_view_pose`). Ground truth comes
+from the renderer: per-instance visible masks, boxes and class ids
+(:data:`services.twin.scene.CLASS_IDS`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -37,6 +40,8 @@ class RenderedView:
     classes: np.ndarray
     ignore: np.ndarray
     seed: int
+    #: For a palm view: how its pose was drawn (:class:`PalmPose` fields), for per-subset scores.
+    meta: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -49,8 +54,9 @@ class Sample:
     masks: np.ndarray
 
 
-#: The scene kinds the demo detector learns, each with the fixed camera that sees it in the twin.
-SCENE_CAMERAS: dict[str, str] = {"bush": "d415", "flowers": "zed2"}
+#: The scene kinds the detectors learn, each with the camera that sees it in the twin (the demo
+#: model: bush and flowers; the palm model: palm).
+SCENE_CAMERAS: dict[str, str] = {"bush": "d415", "flowers": "zed2", "palm": "palm"}
 #: Targets per random scene, drawn uniformly in [lo, hi): berries on a bush, heads on a bench.
 BERRIES_PER_SCENE = (4, 11)
 FLOWERS_PER_SCENE = (6, 11)
@@ -63,15 +69,149 @@ def class_names() -> dict[int, str]:
     return {v: k for k, v in sorted(CLASS_IDS.items(), key=lambda kv: kv[1])}
 
 
+# -- the in-palm camera at the pre-grasp point ------------------------------------------------------
+#: The twin error profile whose arm and hand-eye errors the palm views carry (deploy/twin/profiles/).
+PALM_ERROR_PROFILE = "field"
+#: The crop whose sequence the palm views follow (deploy/crops/): item length, cone, re-centre range.
+PALM_CROP = "blackberry"
+#: Share of palm scenes that are a thesis-grid cell (one replica on its bar, leaves behind it) rather
+#: than a random bush (berries among canes, leaves in front): the two scenes the cell is run on.
+#: Chosen so both are well represented, not measured.
+PALM_GRID_SHARE = 1 / 3
+#: Grid-cell scenes: berry height above the bush floor (mm) and tilt (rad) drawn uniformly over the
+#: span of the thesis grid (320-560 mm, 0-pi/2, Table 8.1), widened to the random bush's heights.
+PALM_GRID_HEIGHT_MM = (230.0, 560.0)
+PALM_GRID_TILT_RAD = (0.0, np.pi / 2)
+#: Share of palm views whose approach comes in tilted within the crop's approach cone (the motion
+#: service's tolerance search when the aligned pre-grasp does not plan); chosen, not measured.
+PALM_TILTED_SHARE = 0.5
+#: Share of palm views with an extra lateral tool offset, uniform over a disc of the crop's
+#: ``recentre_max_m`` (the largest correction the orchestrator trusts): the pose-estimate and
+#: arm errors the field profile does not model (thesis pose 79.5 %), so the detector finds the
+#: berry wherever a re-centre could act on it. The other views carry the field profile's errors only.
+PALM_OFFSET_SHARE = 0.5
+
+
+def target_found(view: RenderedView, boxes: np.ndarray, scores: np.ndarray, conf: float, iou: float) -> bool | None:
+    """Whether a detection (``boxes`` (n, 4) xyxy frame pixels, ``scores`` (n,)) at ``conf`` or
+    above matches a palm view's aimed-at berry at box IoU ``iou`` or more; None when that berry is
+    hidden (not visible, or under MIN_VISIBLE_PX: nothing to find)."""
+    from services.vision.metrics import box_iou
+
+    k = view.meta.get("target_index", -1)
+    if k < 0 or view.ignore[k]:
+        return None
+    op = np.asarray(scores) >= conf
+    if not op.any():
+        return False
+    return bool((box_iou(np.asarray(boxes)[op], view.boxes[k : k + 1])[:, 0] >= iou).any())
+
+
+def palm_crop():
+    """(harvest block, item length in m) of :data:`PALM_CROP`'s profile."""
+    from services.common.crops import crop_path, harvest_of, read_crop_data
+
+    _, harvest, item_length_m = harvest_of(read_crop_data(crop_path(PALM_CROP)), PALM_CROP)
+    return harvest, item_length_m
+
+
+@dataclass(frozen=True)
+class PalmPose:
+    """Where the palm camera stands for one palm view: ``T_base_camera`` (4x4, m) and how it was
+    drawn: the berry aimed at, the approach tilt (rad) off the berry's axis, the extra lateral tool
+    offset (m), the stand-off (m) of the pre-grasp point from the grasp pose, and the field
+    errors' share of the tool position error (m: hand-eye residual, depth scale and arm error)."""
+
+    T_base_camera: np.ndarray
+    berry_id: str
+    tilt_rad: float
+    offset_m: float
+    standoff_m: float
+    field_error_m: float
+
+
+def palm_view_pose(scene, berry_index: int, rng: np.random.Generator, profile=None) -> PalmPose:
+    """The in-palm camera's pose when the sequence ends its approach to berry ``berry_index`` of
+    ``scene``: the grasp pose of the berry *as the pipeline estimates it* from the fixed camera
+    (the true pose through ``profile``'s hand-eye residual and depth scale error), tilted with
+    probability :data:`PALM_TILTED_SHARE` by up to the crop's ``approach_cone_rad`` about the
+    berry's centre (any roll: the tube is axisymmetric), backed off to the pre-grasp point (item
+    length plus one of the tolerance search's extra stand-offs), moved sideways with probability
+    :data:`PALM_OFFSET_SHARE` by up to ``recentre_max_m``, and off by one arm motion's error.
+    Metres and radians; ``profile`` defaults to :data:`PALM_ERROR_PROFILE`."""
+    from scipy.spatial.transform import Rotation
+
+    from services.motion.planning import TOLERANCE_EXTRA_STANDOFFS_M, pre_grasp_pose
+    from services.pose.frames import grasp_pose
+    from services.twin.errors import CameraError, draw_arm_offset, load_profile
+
+    profile = profile or load_profile(PALM_ERROR_PROFILE)
+    harvest, item_length_m = palm_crop()
+    berry = scene.berries[berry_index]
+    fixed = next(c for c in scene.cameras if c.mount == "fixed")
+    # The pipeline's estimate: the fixed camera's reported pose and depth carry the calibration error.
+    T_delta, depth_scale = CameraError(profile, seed=int(rng.integers(0, 2**31))).draw(fixed.id)
+    T_bc = fixed.T_base_camera()
+    T_cam_berry = np.linalg.inv(T_bc) @ berry.T_base_target()
+    T_cam_berry[:3, 3] *= depth_scale
+    T_est = T_bc @ T_delta @ T_cam_berry
+    T = grasp_pose(T_est)
+    T[:3, :3] = T[:3, :3] @ Rotation.from_rotvec([0.0, 0.0, rng.uniform(0.0, 2 * np.pi)]).as_matrix()
+    tilt = float(rng.uniform(0.0, harvest.approach_cone_rad)) if rng.random() < PALM_TILTED_SHARE else 0.0
+    if tilt:
+        phi = rng.uniform(0.0, 2 * np.pi)
+        axis = np.cos(phi) * T[:3, 0] + np.sin(phi) * T[:3, 1]
+        T[:3, :3] = Rotation.from_rotvec(axis * tilt).as_matrix() @ T[:3, :3]
+    standoff = item_length_m + float(rng.choice(TOLERANCE_EXTRA_STANDOFFS_M))
+    P = pre_grasp_pose(T, standoff)
+    offset = 0.0
+    if rng.random() < PALM_OFFSET_SHARE:
+        # uniform over the disc: radius by the square root of a uniform draw
+        offset = float(harvest.recentre_max_m * np.sqrt(rng.random()))
+        phi = rng.uniform(0.0, 2 * np.pi)
+        P[:3, 3] += offset * (np.cos(phi) * P[:3, 0] + np.sin(phi) * P[:3, 1])
+    # the field errors' share: the estimate's centre off the true one, plus the arm's error
+    estimate_error = T[:3, 3] - np.asarray(berry.centre, float)
+    arm_error = draw_arm_offset(profile, rng)
+    P[:3, 3] += arm_error
+    field_error = float(np.linalg.norm(estimate_error + arm_error))
+    return PalmPose(P @ palm_camera(scene).tool_camera(), berry.id, tilt, offset, standoff, field_error)
+
+
+def palm_camera(scene):
+    """The scene's in-palm camera (mount ``palm``)."""
+    return next(c for c in scene.cameras if c.mount == "palm")
+
+
+def palm_scene(scene_seed: int, rng: np.random.Generator):
+    """The scene of palm scene ``scene_seed``: a thesis-grid cell (share :data:`PALM_GRID_SHARE`)
+    or a random bush."""
+    from services.twin.scene import grid_scene, random_bush_scene
+
+    if rng.random() < PALM_GRID_SHARE:
+        return grid_scene(int(rng.uniform(*PALM_GRID_HEIGHT_MM)), float(rng.uniform(*PALM_GRID_TILT_RAD)),
+                          seed=scene_seed)
+    return random_bush_scene(scene_seed, n_berries=int(rng.integers(*BERRIES_PER_SCENE)))
+
+
 def render_view(scene_seed: int, view: int, kind: str = "bush") -> RenderedView:
     """Render view ``view`` of the random ``kind`` scene ``scene_seed`` (deterministic) with the
-    kind's fixed camera (:data:`SCENE_CAMERAS`)."""
+    kind's camera (:data:`SCENE_CAMERAS`): a fixed one jittered, or for ``palm`` the in-palm
+    camera at the pre-grasp point of one of the scene's berries (:func:`palm_view_pose`)."""
     from services.twin.render import render
     from services.twin.scene import look_at, random_bush_scene, random_flower_scene
 
     if kind not in SCENE_CAMERAS:
         raise ValueError(f"unknown scene kind {kind!r} (known: {sorted(SCENE_CAMERAS)})")
     rng = np.random.default_rng([scene_seed, view])
+    meta: dict = {}
+    if kind == "palm":
+        # the scene is drawn from the scene seed alone, so every view of it sees the same bush
+        scene = palm_scene(scene_seed, np.random.default_rng([scene_seed, 0xBA1]))
+        pose = palm_view_pose(scene, int(rng.integers(len(scene.berries))), rng)
+        meta = {k: v for k, v in asdict(pose).items() if k != "T_base_camera"}
+        r = render(scene, palm_camera(scene), pose.T_base_camera, seed=int(rng.integers(0, 2**31)))
+        return _view_truth(r, scene_seed, meta)
     if kind == "bush":
         scene = random_bush_scene(scene_seed, n_berries=int(rng.integers(*BERRIES_PER_SCENE)))
     else:
@@ -83,12 +223,19 @@ def render_view(scene_seed: int, view: int, kind: str = "bush") -> RenderedView:
         tgt = np.asarray(cam.look_at) + rng.uniform(-VIEW_TARGET_JITTER_M, VIEW_TARGET_JITTER_M, 3)
         T = look_at(pos, tgt)
     r = render(scene, cam, T, seed=int(rng.integers(0, 2**31)))
+    return _view_truth(r, scene_seed, meta)
+
+
+def _view_truth(r, scene_seed: int, meta: dict) -> RenderedView:
+    """A render's per-instance ground truth (every visible target; hidden ones marked ignore)."""
     keep = [i for i in r.instances if i.visible_px > 0 and i.box_xyxy is not None]
     boxes = np.array([i.box_xyxy for i in keep], np.float32).reshape(-1, 4)
     masks = np.stack([r.mask(i.index) for i in keep]) if keep else np.zeros((0, *r.rgb.shape[:2]), bool)
     ignore = np.array([i.visible_px < MIN_VISIBLE_PX for i in keep], bool)
     classes = np.array([i.class_id for i in keep], np.int64)
-    return RenderedView(r.rgb, r.depth, boxes, masks, classes, ignore, scene_seed)
+    if "berry_id" in meta:  # which truth row is the berry the tube aims at (-1: hidden)
+        meta = {**meta, "target_index": next((k for k, i in enumerate(keep) if i.target_id == meta["berry_id"]), -1)}
+    return RenderedView(r.rgb, r.depth, boxes, masks, classes, ignore, scene_seed, meta)
 
 
 def letterbox_sample(v: RenderedView, input_hw: tuple[int, int]) -> Sample:

@@ -8,16 +8,20 @@ the vision service loads it exactly as it loads a user's Berr-YOLO export.
 It learns the twin's four classes (:data:`services.twin.scene.CLASS_IDS`: blackberry, pansy,
 snapdragon, marigold) from both benches the twin renders: random bushes seen by the D415 and
 random top-down flower benches seen by the ZED2, so ``harvest demo`` finds its targets for every
-crop profile.
+crop profile. ``--view palm`` trains the palm model instead: the same network on the in-palm
+camera's close-up of a berry at the pre-grasp point (``tools.detector_data.palm_view_pose``: the
+``field`` profile's hand-eye and arm errors, tilted approaches within the crop's cone, offsets up
+to the largest re-centre), one class (blackberry), input 352x256 for the 471x345 frame.
 
 Needs torch (an optional extra: ``pip install torch``). Reproducible from ``--seed``: the twin's
 scenes, the augmentation and the weight initialisation all derive from it; evaluation scenes use
 seeds the training never draws (see :data:`EVAL_SEED_BASE`).
 
     python -m tools.train_detector --out services/vision/models/berry-seg-demo.onnx
+    python -m tools.train_detector --view palm --out services/vision/models/berry-palm-demo.onnx
 
-The defaults are the settings of the shipped model: 110 bush and 40 flower-bench scenes, 3 views
-each (450 renders, about a minute to render) and 22 epochs.
+The defaults are the settings of the shipped models (:data:`VIEWS`): for the demo model 110 bush
+and 40 flower-bench scenes, 3 views each (450 renders, about a minute to render) and 22 epochs.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import argparse
 import json
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +46,39 @@ PROTO_STRIDE = 4
 NUM_MASKS = 32
 #: Training scenes use seeds [seed*100000, seed*100000 + n); evaluation uses EVAL_SEED_BASE + k.
 EVAL_SEED_BASE = 10_000_000
+
+
+@dataclass(frozen=True)
+class View:
+    """What one shipped model learns: the network input (height, width) in pixels (a multiple of
+    16, the stride-16 context), its scene kinds (``tools.detector_data.SCENE_CAMERAS``), whether it
+    keeps the twin's four classes or blackberries only, its metadata description and the default
+    data set and schedule (scenes per kind, views per scene, epochs)."""
+
+    input_hw: tuple[int, int]
+    kinds: tuple[str, ...]
+    berries_only: bool
+    description: str
+    scenes: int
+    flower_scenes: int
+    views: int
+    epochs: int
+
+
+#: Where each view's model ships (the vision settings' defaults load them from there).
+SHIPPED = {"main": ROOT / "services/vision/models/berry-seg-demo.onnx",
+           "palm": ROOT / "services/vision/models/berry-palm-demo.onnx"}
+VIEWS = {
+    # A 1280x720 frame letterboxes to 512x288 exactly.
+    "main": View(INPUT_HW, ("bush", "flowers"), False,
+                 "harvest demo berry and flower segmenter trained on digital-twin renders", 110, 40, 3, 22),
+    # The 471x345 palm frame letterboxes to 352x258 -> 350x256 (scale 0.742); a berry 80-100 px
+    # wide in the frame stays 60-75 px at the input, 7-9 head cells. Sized for a CPU training run
+    # of about half an hour on one thread; not tuned to a score.
+    "palm": View((256, 352), ("palm",), True,
+                 "harvest in-palm berry segmenter trained on digital-twin palm-camera renders at the pre-grasp point",
+                 150, 0, 4, 24),
+}
 
 
 def build_model(nc: int):
@@ -195,13 +233,16 @@ def train(args) -> Path:
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
     t0 = time.time()
-    scenes = {"bush": args.scenes, "flowers": args.flower_scenes}
-    samples = make_samples(args.seed * 100_000, scenes, args.views, INPUT_HW, workers=args.workers)
-    names = class_names()  # the twin's labels; the crop profiles' class_names map them to crops
-    print(f"{len(samples)} training images from {args.scenes} bush and {args.flower_scenes} flower scenes "
-          f"in {time.time() - t0:.0f} s", flush=True)
+    view = VIEWS[args.view]
+    input_hw = view.input_hw
+    scenes = scene_counts(view, args)
+    samples = make_samples(args.seed * 100_000, scenes, args.views, input_hw, workers=args.workers)
+    names = model_names(view)  # the twin's labels; the crop profiles' class_names map them to crops
+    if view.berries_only:
+        samples = [only_classes(s, names) for s in samples]
+    print(f"{len(samples)} training images from scenes {scenes} in {time.time() - t0:.0f} s", flush=True)
     net = build_model(len(names))
-    fh, fw = INPUT_HW[0] // HEAD_STRIDE, INPUT_HW[1] // HEAD_STRIDE
+    fh, fw = input_hw[0] // HEAD_STRIDE, input_hw[1] // HEAD_STRIDE
     anchors_t = anchor_points((fh, fw), HEAD_STRIDE)
     anchors = anchors_t.numpy()
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
@@ -262,27 +303,49 @@ def train(args) -> Path:
     return export(net, names, args)
 
 
+def scene_counts(view: View, args) -> dict[str, int]:
+    """Scenes to render per kind: the demo model's bush and flower benches, or the palm scenes."""
+    if view.kinds == ("palm",):
+        return {"palm": args.scenes}
+    return {"bush": args.scenes, "flowers": args.flower_scenes}
+
+
+def model_names(view: View) -> dict[int, str]:
+    """Class id -> name the model is exported with: the twin's four, or blackberry alone (its id is
+    the twin's, so a palm detection reads as the same class as a main-camera one)."""
+    names = class_names()
+    return {k: v for k, v in names.items() if v == "blackberry"} if view.berries_only else names
+
+
+def only_classes(s: Sample, names: dict[int, str]) -> Sample:
+    """``s`` keeping the instances of the classes in ``names``."""
+    keep = np.isin(s.classes, list(names))
+    return Sample(s.image, s.boxes[keep], s.classes[keep], s.masks[keep])
+
+
 def export(net, names: dict[int, str], args) -> Path:
     import onnx
     import torch
 
+    view = VIEWS[args.view]
     net.eval()
-    wrapper = Exported.module(net, INPUT_HW).eval()
+    wrapper = Exported.module(net, view.input_hw).eval()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    dummy = torch.zeros(1, 3, *INPUT_HW)
+    dummy = torch.zeros(1, 3, *view.input_hw)
     with warnings.catch_warnings():  # the TorchScript exporter is deprecated but gives plain opset-17 graphs
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(wrapper, (dummy,), str(out), input_names=["images"], output_names=["output0", "output1"],
                           opset_version=17, dynamo=False)
     model = onnx.load(str(out))
     meta = {
-        "description": "harvest demo berry and flower segmenter trained on digital-twin renders",
+        "description": view.description,
         "author": "harvest-services", "version": "1", "license": "see repository",
-        "stride": str(HEAD_STRIDE * 2), "task": "segment", "batch": "1", "imgsz": str(list(INPUT_HW)),
+        "stride": str(HEAD_STRIDE * 2), "task": "segment", "batch": "1", "imgsz": str(list(view.input_hw)),
         "names": str(names), "channels": "3", "end2end": "False",
         "args": str({"seed": args.seed, "scenes": args.scenes, "flower_scenes": args.flower_scenes,
-                     "views": args.views, "epochs": args.epochs}),
+                     "views": args.views, "epochs": args.epochs}
+                    | ({"view": args.view} if args.view != "main" else {})),
     }
     del model.metadata_props[:]
     for k, v in meta.items():
@@ -297,17 +360,25 @@ def export(net, names: dict[int, str], args) -> Path:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", default=str(ROOT / "services/vision/models/berry-seg-demo.onnx"))
+    p.add_argument("--view", choices=sorted(VIEWS), default="main",
+                   help="main: the fixed cameras' bush and flower model; palm: the in-palm camera's berry model")
+    p.add_argument("--out", default=None, help="default: the shipped model of --view in services/vision/models/")
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--scenes", type=int, default=110, help="random bush scenes to render")
-    p.add_argument("--flower-scenes", type=int, default=40, help="random flower-bench scenes to render")
-    p.add_argument("--views", type=int, default=3, help="camera views per scene")
-    p.add_argument("--epochs", type=int, default=22)
+    p.add_argument("--scenes", type=int, default=None, help="random bush (or palm) scenes to render")
+    p.add_argument("--flower-scenes", type=int, default=None, help="random flower-bench scenes to render")
+    p.add_argument("--views", type=int, default=None, help="camera views per scene")
+    p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--lr", type=float, default=4e-3)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="render processes")
     args = p.parse_args(argv)
+    view = VIEWS[args.view]
+    for name in ("scenes", "flower_scenes", "views", "epochs"):
+        if getattr(args, name) is None:
+            setattr(args, name, getattr(view, name))
+    if args.out is None:
+        args.out = str(SHIPPED[args.view])
     if args.scenes < 0 or args.flower_scenes < 0 or args.scenes + args.flower_scenes == 0:
         p.error("--scenes and --flower-scenes must not be negative, and not both 0")
     if args.seed * 100_000 + max(args.scenes, args.flower_scenes) > EVAL_SEED_BASE or args.seed < 0:

@@ -3,7 +3,7 @@
 robot: cell1
 camera: d415
 # The in-palm camera's id; leave empty when the gripper has none (re-centre is then a no-op).
-palm_camera: ""
+palm_camera: palm
 required_services: [vision, pose, motion, gripper]
 data_dir: data
 records_synchronous: NORMAL   # FULL also survives power loss, at an fsync per record

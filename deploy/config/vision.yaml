@@ -31,6 +31,12 @@ detector:
   providers: auto       # or [TensorrtExecutionProvider, CUDAExecutionProvider, CPUExecutionProvider]
   mask_mode: retina     # Ultralytics' retina_masks=True: masks resampled once to camera pixels, where the
                         # pose stage reads depth; "input" (its predict default) steps edges by frame/input px
+# Camera id -> a model of its own (every other detector setting above is shared); each id must be a
+# camera above and each file must exist. Default: the in-palm camera runs the shipped palm model
+# (services/vision/models/berry-palm-demo.onnx, trained on the twin's close-up palm views at the
+# pre-grasp point: the main model fragments that view). An empty mapping runs every camera on `model`.
+# camera_models:
+#   palm: path/to/palm-model.onnx
 segmenter:
   kind: auto            # seg models bring their masks; detect-only models use SAM if given, else classical
   # sam_encoder: models/sam_vit_b_encoder.onnx

@@ -33,6 +33,14 @@ direction:
 axis_confidence:
   elongation_full: 0.70     # sqrt(l2/l1) at or below which the axis is trusted fully
   elongation_none: 0.90     # sqrt(l2/l1) at or above which the cloud is near-spherical
+# Solidity gate (services/pose/solidity.py): a cloud flatter than this, PCA sqrt(l3/l2), is refused
+# as flat (a board's black square, a leaf), counted as flat_cloud. Derived, not tuned: the flattest
+# view of an unoccluded berry is broadside, the cap of a ball of r = 12 mm (width_m / 2); the 3 px
+# erosion takes 1.9 mm off its rim at 0.6 m (the far end of the D415's 0.3-0.6 m working range,
+# fx 924 px), and the D415's stereo noise there is 0.57 mm (55 mm baseline, 0.08 px disparity, its
+# datasheet): flatness of that cap sampled by area = 0.317 (expected_min_flatness). Boards
+# measured 0.07-0.23 and twin berries 0.41 and more (tests/pure/test_vision_board_negatives.py).
+min_flatness: 0.317
 harvest:                    # the orchestrator's sequence for this crop (services/common/crops.py)
   # Poses below min_confidence are skipped. 0.4, not 0.5: a berry leaning 45 degrees gets a
   # weaker gravity prior on its direction, so correct poses (graded Complete from the twin's truth)

@@ -194,7 +194,8 @@ def _record_trial(store: RunStore, bench_id: str, i: int, crop: str, sequence: s
     store.finish_run(run_id, "finished", result.detail)
 
 
-def bench_markdown(result: BenchResult, machine: str, command: str, notes: str = "") -> str:
+def bench_markdown(result: BenchResult, machine: str, command: str, notes: str = "",
+                   profile_name: str = "ideal") -> str:
     """The ``harvest`` section of BENCHMARKS.md: per-sub-task relative rates with Wilson
     intervals, graded and pipeline views, beside the thesis's Table 8.1."""
     from services.orchestrator.report import LEGEND, markdown_views
@@ -224,7 +225,25 @@ def bench_markdown(result: BenchResult, machine: str, command: str, notes: str =
         lines.append("| " + " | ".join([t.cell, str(t.trials)] + vals) + " |")
     if result.failures:
         lines += ["", f"{len(result.failures)} trial(s) raised: " + "; ".join(result.failures[:5])]
+    if profile_name != "ideal":
+        lines += not_modelled_lines(graded or pipe, result.subtasks)
     return "\n".join(lines)
+
+
+def not_modelled_lines(overall: ScoreTable, subtasks: list[str]) -> list[str]:
+    """For each sub-task still at 100 % (relative) on an error profile, the physical effect the
+    twin lacks that would fail it (:data:`services.twin.errors.NOT_MODELLED`), as report lines."""
+    from services.twin.errors import NOT_MODELLED
+
+    out = []
+    for s in subtasks:
+        rate = overall.relative(s)
+        if rate is not None and rate.trials and rate.successes == rate.trials:
+            why = NOT_MODELLED.get(s)
+            out.append(f"- {s} at 100 %: " + (f"the twin does not model {why}." if why else
+                                              "no missing effect that would fail it is known."))
+    return ["", "Sub-tasks this profile leaves at 100 %, and what the twin lacks that would fail them:", ""] + out \
+        if out else []
 
 
 def cell_pct(table: ScoreTable, subtask: str) -> str:

@@ -70,14 +70,19 @@ def camera_on_flange(offset_m=(0.0, 0.06, 0.0), tilt_rad: float = np.radians(10.
 def sample_arm_views(robot, spec: BoardSpec, K: np.ndarray, image_size: tuple[int, int], mode: HandEyeMode,
                      X_true: np.ndarray, Y_true: np.ndarray, n_views: int, rng: np.random.Generator, *,
                      min_distance_m: float = 0.25, max_batches: int = 25, arm_error_m: float = 0.0,
-                     arm_error_rad: float = 0.0) -> list[ArmView]:
+                     arm_error_rad: float = 0.0, arm=None) -> list[ArmView]:
     """Joint vectors within the limits, free of self-collision, whose FK puts the whole board in
     the camera's view; poses at least ``MIN_POSE_SEPARATION_RAD`` apart in orientation.
 
     ``X_true``/``Y_true``: T_base_camera / T_flange_board (eye-to-hand) or T_flange_camera /
     T_base_board (eye-in-hand). ``arm_error_m`` / ``arm_error_rad``: standard deviation of the
     arm's true flange pose about its FK (repeatability): the board is placed where the arm really
-    is, while the view reports the FK pose, as a real controller would."""
+    is, while the view reports the FK pose, as a real controller would.
+
+    ``arm``: the twin's own arm error model instead (:class:`services.twin.errors.ArmError`, from an
+    error profile): each view is a new motion (``motion_started``) and the flange truly ends where
+    ``arm.apply`` puts it. That model offsets the tool's position only (the thesis reports
+    positions only), and a rigid offset moves the flange as it moves the tool."""
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     chosen: list[ArmView] = []
     for _ in range(max_batches):
@@ -91,7 +96,11 @@ def sample_arm_views(robot, spec: BoardSpec, K: np.ndarray, image_size: tuple[in
                 continue
             if robot.self_collides(q):
                 continue
-            if arm_error_m or arm_error_rad:
+            if arm is not None:
+                arm.motion_started()
+                F_true = arm.apply(F)
+                C = invert(X_true) @ F_true @ Y_true if mode == "eye_to_hand" else invert(F_true @ X_true) @ Y_true
+            elif arm_error_m or arm_error_rad:
                 E = np.eye(4)
                 E[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, arm_error_rad, 3)).as_matrix()
                 E[:3, 3] = rng.normal(0.0, arm_error_m, 3)

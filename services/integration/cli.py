@@ -94,7 +94,7 @@ def _write_bench_section(args, settings, result, error_profile, cell_file: str) 
         notes.insert(1, "Open loop: " + ", ".join(OPEN_LOOP_FEATURES) + " off.")
     section = ("harvest" if error_profile.name == "ideal" else f"harvest-{error_profile.name}") + \
         ("-open-loop" if args.open_loop else "")
-    return write_section(section, bench_markdown(result, machine(), command, " ".join(notes)))
+    return write_section(section, bench_markdown(result, machine(), command, " ".join(notes), error_profile.name))
 
 
 def _bench_flowers(args, settings, error_env: dict, error_profile) -> int:
@@ -196,8 +196,14 @@ def cmd_demo(args) -> int:
 
 def cmd_eval_pose(args) -> int:
     from services.integration.pose_eval import main
+    from services.twin.errors import ProfileError
 
-    return main(n=args.n, seed=args.seed, out_dir=args.out, leaves=not args.no_leaves, write=not args.no_write)
+    try:
+        return main(n=args.n, seed=args.seed, out_dir=args.out, leaves=not args.no_leaves, write=not args.no_write,
+                    profile=args.profile)
+    except ProfileError as exc:
+        print(f"harvest eval-pose: {exc}", file=sys.stderr)
+        return 2
 
 
 def register(sub) -> None:
@@ -236,4 +242,7 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=None, help="where the histogram PNG goes (default: the results directory)")
     p.add_argument("--no-leaves", action="store_true", help="switch the occluding leaves off")
     p.add_argument("--no-write", action="store_true", help="print the table only; do not touch BENCHMARKS.md")
+    p.add_argument("--profile", default="ideal",
+                   help="twin error profile (a name under deploy/twin/profiles/ or a YAML file); "
+                        "other than ideal: reported beside ideal on the same seeds")
     p.set_defaults(func=cmd_eval_pose)

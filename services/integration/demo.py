@@ -46,7 +46,7 @@ def format_event(ev) -> str:
     score = "" if ev.score is None else f" [{ev.score}]"
     who = f"{ev.target_id} " if ev.target_id else ""
     detail = f" - {ev.detail}" if ev.detail else ""
-    return f"  {who}{ev.step}: {ev.outcome}{score}{detail}"
+    return f"  {who}{ev.step}: {ev.outcome.replace('_', ' ')}{score}{detail}"
 
 
 def print_flower_summary(bus, store, run_id: str, crop: str, out: TextIO) -> None:
@@ -159,10 +159,13 @@ def run_demo(*, crop: str = "blackberry", max_targets: int = 3, cell_file: Path 
             if overheads:
                 total = [o.total_ms for o in overheads]
                 own = [o.orchestrator_ms for o in overheads]
-                print(f"overhead per pick (wall minus arm motion, gripper and planning): median "
-                      f"{statistics.median(total):.0f} ms, max {max(total):.0f} ms, n = {len(total)}; of which "
-                      f"the orchestrator's own (outside its queries): median {statistics.median(own):.0f} ms",
-                      file=out)
+                seen = [o.perception_ms for o in overheads]
+                palm = (f"; in-palm camera capture and detection (not in the overhead): median "
+                        f"{statistics.median(seen):.0f} ms") if any(seen) else ""
+                print(f"overhead per pick (wall minus arm motion, gripper, planning and the in-palm camera's "
+                      f"capture and detection): median {statistics.median(total):.0f} ms, max {max(total):.0f} ms, "
+                      f"n = {len(total)}; of which the orchestrator's own (outside its queries): median "
+                      f"{statistics.median(own):.0f} ms{palm}", file=out)
             if crop in FLOWER_CROPS:
                 print_flower_summary(bus, store, run_id, crop, out)
         finally:

@@ -52,15 +52,13 @@ SECTION_TITLE = "## Flower benchmark"
 OVERHEAD_NOTE = (
     "Where it goes: the orchestrator's own part (the cutter steps' geometry, the sides of the stem, the record "
     "and events) is a few milliseconds a pick; the rest lies inside the queries, beyond the time the peers "
-    "report. The largest share is the release: the gripper service opens the cutter's jaws (the board's OPEN, "
-    "polled until the jaws report open) before its pneumatic release, and the GripperResult's `duration_s` covers "
-    "the pneumatic release only (services/gripper/cutter.py `release_all`), so the jaws' opening - board time, "
-    "about as long as their closing, which the cut step reports - is counted as overhead. Then each plan and "
-    "execution: the motion service reads the arm's joints fresh over its serial link before it plans and again "
-    "before it executes, outside the planning and motion time it "
-    "reports, and every query is a bus round trip. A side of the stem the motion service refuses costs one "
-    "more plan query (its planning time is counted as planning). None of these is in the flower steps' own code. "
-    "The figures grow with the load on the machine's two cores (the services poll and answer on the same cores).")
+    "report, step by step as the table above gives it. In each plan and execution the motion service reads the "
+    "arm's joints fresh over its serial link (before it plans and again before it executes), outside the "
+    "planning and motion time it reports, and every query is a bus round trip. The release's jaw opening is board "
+    "time the gripper service reports (services/gripper/cutter.py `release_all`). A side of the stem whose "
+    "approach or slide the motion service refuses costs one more plan query (its planning time is counted as "
+    "planning). None of these is in the flower steps' own code. The figures grow with the load on the machine's "
+    "two cores (the services poll and answer on the same cores).")
 
 
 class FlowerCell(BaseModel):

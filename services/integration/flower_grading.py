@@ -3,8 +3,10 @@ approach, ingestion, cut, dispose, release), each against what the twin's flower
 (:mod:`services.twin.flower_cutting`) recorded. Thresholds (all in :data:`LEGEND`):
 
 * detection: the target lies within ``DETECTION_RADIUS_M`` of a true flower's apex;
-* pose: the plucking point within ``POSE_COMPLETE_M`` (Complete) / ``POSE_PARTIAL_M`` (Partial) of
-  the twin's true cut point;
+* pose: Unsatisfactory when the plucking point lies above the flower's true calyx base (too
+  shallow: the research's own failure, "underestimation", in 4 of its 60 test flowers); else
+  within ``POSE_COMPLETE_M`` (Complete) / ``POSE_PARTIAL_M`` (Partial) of the twin's true cut point
+  (the research's upper line at the true diameter);
 * approach: the pre-cut pose the approach went to (commanded; the twin keeps no rest of the arm
   beside a flower) puts the jaws' centre beside the true stem: its distance from the stem's axis
   within ``capture_radius_m`` of the stand-off, at a depth between the calyx base and the cut band's
@@ -13,23 +15,22 @@ approach, ingestion, cut, dispose, release), each against what the twin's flower
   jaws closed beside it: Unsatisfactory);
 * cut: severed between the calyx base and ``cut band`` below it (Complete), deeper (a long stem:
   Partial), above the calyx base (the head damaged) or not at all (a miss): Unsatisfactory. The
-  calyx base is the research's mean calyx height at the true diameter (Table 6.1's regression
-  line); the cut band is the research's own safety offset (its upper 85 % line's distance below
-  that regression line) plus ``POSE_COMPLETE_M``;
+  calyx base is the flower's true calyx height: the research's mean at the true diameter (Table
+  6.1's regression line) plus the flower's own offset from it (``FlowerTruth.calyx_offset_m``, the
+  twin profile's calyx scatter; 0 in ``ideal``); the cut band is the research's own safety offset
+  (its upper 85 % line's distance below that regression line) plus ``POSE_COMPLETE_M``;
 * dispose: the jaws opened over the punnet (the flower disposed: Complete; dropped elsewhere:
   Unsatisfactory); release: the flower left the jaws (disposed or dropped: Complete; still held:
   Unsatisfactory).
 
 A sub-task the pipeline never tried is None (not reached), and nothing after an Unsatisfactory
-sub-task is judged. The twin's flowers carry no per-flower calyx scatter (the research's
-underestimates, 4 of its test flowers, are not modelled): the cut judge measures the pipeline's
-diameter, pose and arm errors against the mean line only.
+sub-task is judged. Without the calyx scatter (the ``ideal`` profile) every calyx lies on the
+mean line and the judges measure the pipeline's diameter, pose and arm errors only.
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
@@ -37,7 +38,7 @@ from schemas.twin import FlowerTruth, TwinTruth
 from services.common.crops import CROPS_DIR
 from services.common.config import read_yaml
 from services.orchestrator.flower_reference import GRADED_LEGEND
-from services.orchestrator.cutter_steps import PRECUT_STANDOFF_M, cutter_goals, cutter_in_tool, plucking_point_base
+from services.orchestrator.cutter_steps import PRECUT_STANDOFF_M, cutter_goals, plucking_point_base
 from services.twin.flower_cutting import CutterModel
 
 #: Sub-tasks of the flower sequence, in order.
@@ -49,8 +50,6 @@ DETECTION_RADIUS_M = 0.06
 POSE_COMPLETE_M, POSE_PARTIAL_M = 0.010, 0.020
 #: The cutter's reach as the twin judges it.
 CUTTER = CutterModel()
-#: The arm whose cutter frame the approach is judged with (the shipped description).
-ROBOT_DESCRIPTION = Path("deploy/robots/mycobot_pro_320.yaml")
 
 #: The thresholds as the report's legend states them (services.orchestrator.flower_reference).
 LEGEND = GRADED_LEGEND
@@ -65,10 +64,11 @@ def plucking_lines(species: str) -> tuple[float, float, float]:
 
 
 def calyx_band(flower: FlowerTruth) -> tuple[float, float]:
-    """(calyx base depth below the apex m, end of the Complete cut band m) for a true flower."""
+    """(calyx base depth below the apex m, end of the Complete cut band m) for a true flower: its
+    calyx base on the research's regression line plus its own offset from it, never above the apex."""
     slope, regression, upper = plucking_lines(flower.species)
     d_mm = flower.diameter_m * 1000.0
-    calyx = (slope * d_mm + regression) / 1000.0
+    calyx = max(0.0, (slope * d_mm + regression) / 1000.0 + flower.calyx_offset_m)
     return calyx, calyx + (upper - regression) / 1000.0 + POSE_COMPLETE_M
 
 
@@ -106,8 +106,22 @@ def match_flower(target, flowers: list[FlowerTruth]) -> FlowerTruth | None:
     return best if float(np.linalg.norm(np.asarray(best.apex) - p)) <= DETECTION_RADIUS_M else None
 
 
-def grade_flower_from_truth(record, after: TwinTruth,
-                            description: Path = ROBOT_DESCRIPTION) -> dict[str, int | None]:
+def grade_pose(pluck: np.ndarray, flower: FlowerTruth) -> tuple[int, str]:
+    """The plucking point (m, base) against the true flower: too shallow (above its calyx base,
+    along its true axis) is Unsatisfactory whatever the distance; else by its distance from the
+    true cut point."""
+    apex, axis = np.asarray(flower.apex, float), np.asarray(flower.T_base_target, float)[:3, 2]
+    depth = float((apex - np.asarray(pluck, float)) @ axis)
+    calyx, _ = calyx_band(flower)
+    if depth < calyx:
+        return 0, f"too shallow: {depth * 1000:.1f} mm below the apex, calyx base at {calyx * 1000:.1f} mm"
+    err = float(np.linalg.norm(np.asarray(pluck, float) - np.asarray(flower.cut_point)))
+    if err <= POSE_COMPLETE_M:
+        return 2, ""
+    return (1 if err <= POSE_PARTIAL_M else 0), f"{err * 1000:.1f} mm from the true cut point"
+
+
+def grade_flower_from_truth(record, after: TwinTruth) -> dict[str, int | None]:
     """Grade one flower attempt against the twin's truth once it ended."""
     grades: dict[str, int | None] = {s: None for s in FLOWER_ORDER}
     flowers = list(after.flowers)
@@ -121,14 +135,11 @@ def grade_flower_from_truth(record, after: TwinTruth,
     def tried(name: str) -> bool:
         return record.scores.get(name) is not None
 
-    pluck = plucking_point_base(target)
-    err = float(np.linalg.norm(pluck - np.asarray(flower.cut_point)))
-    judged = {"pose": 2 if err <= POSE_COMPLETE_M else 1 if err <= POSE_PARTIAL_M else 0}
-    T_tool_cutter = cutter_in_tool(description)
-    goals = cutter_goals(target, T_tool_cutter)
+    judged = {"pose": grade_pose(plucking_point_base(target), flower)[0]}
+    goals = cutter_goals(target)  # the cutter frame's (pre-cut, cut) poses
     executed = (record.scores.get("approach") or 0) >= 1  # an approach that never moved stood nowhere
     judged["approach"] = 0 if isinstance(goals, str) or not executed else \
-        _stem_depth_grade(goals[0] @ T_tool_cutter, flower, PRECUT_STANDOFF_M)
+        _stem_depth_grade(goals[0], flower, PRECUT_STANDOFF_M)
     judged["ingestion"] = 2 if flower.severed_depth_m is not None else 0
     judged["cut"] = grade_cut_depth(flower)[0]
     judged["dispose"] = 2 if flower.state == "disposed" else 0

@@ -10,6 +10,15 @@ around the box with ``margin_px`` pixels) and goes through the pose pipeline. Re
 the centre error of the spheroid centre and of the plain centroid, and the timing.
 
 A second part checks flower plucking points on the twin's top-down flower bench.
+
+Every render comes from a twin world on an error profile (``--profile NAME|FILE``, read by
+:func:`services.twin.errors.load_profile` as ``harvest bench`` reads it), one twin start per test so
+each test meets a fresh draw of the profile's camera and plant errors, applied by the twin itself
+(:class:`services.twin.world.TwinWorld`): the hand-eye residual (the pipeline is told the
+calibrated, not the true, camera pose), the depth scale error and the berry size spread. The
+centre error in the base frame (what the arm is sent) carries all three; the camera-frame figures
+(the study's protocol) carry the depth error and the size spread. ``ideal`` draws no error. A
+profile other than ``ideal`` is reported beside ``ideal`` on the same seeds and scenes.
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ from schemas.camera import ImagePlane
 from schemas.vision import Detection, InstanceMask
 from services.pose.crops import load_crop
 from services.pose.pipeline import estimate_detection
+from services.twin.errors import ArmError, ErrorProfile, load_profile
 
 #: The reference study's figures (110 tests): median |cos|, share > 0.9, centre errors (mm).
 THESIS = {"median_cos": 0.9912, "share_cos_09": 0.67, "ellipsoid_mm": 9.29, "ellipsoid_sd_mm": 2.52,
@@ -53,6 +63,26 @@ class BerryTrial:
     end_on: bool = False
     visibility: float = 0.0
     ms: float = float("nan")
+    #: Spheroid centre error (mm) in the base frame: the estimate placed with the camera pose the
+    #: pipeline is told (the calibration's), against the true centre.
+    base_mm: float = float("nan")
+
+
+def twin_start(scene, profile: ErrorProfile, seed: int):
+    """A twin world on ``scene`` under ``profile``: the twin's own camera errors (drawn once per
+    camera) and plant draws (berry sizes), seeded by ``seed`` (one twin start, one calibration)."""
+    from services.twin.world import TwinWorld
+
+    return TwinWorld(scene, arm_error=ArmError(profile, seed=seed))
+
+
+def base_centre_error_mm(centre_camera: np.ndarray, T_base_camera_reported: np.ndarray,
+                         true_centre_camera: np.ndarray, T_base_camera_true: np.ndarray) -> float:
+    """Distance (mm) between an estimate (m, camera frame) placed in the base frame with the
+    reported camera pose and the truth (m, camera frame) placed with the true one."""
+    est = T_base_camera_reported[:3, :3] @ centre_camera + T_base_camera_reported[:3, 3]
+    true = T_base_camera_true[:3, :3] @ true_centre_camera + T_base_camera_true[:3, 3]
+    return 1e3 * float(np.linalg.norm(est - true))
 
 
 def detection_from_render(render, index: int, margin_px: int, detection_id: str = "d0") -> Detection | None:
@@ -111,16 +141,18 @@ def held_berry_scene(rng: np.random.Generator, *, leaves: bool, max_tilt: float 
 
 
 def run_berry_trials(n: int, seed: int, *, leaves: bool = True, margin_px: int = DEFAULT_MARGIN_PX,
-                     max_tilt: float = 3 * math.pi / 4) -> list[BerryTrial]:
-    """``n`` arm-held berry tests rendered by the twin, each through the pose pipeline."""
-    from services.twin.render import render
-
+                     max_tilt: float = 3 * math.pi / 4, profile: ErrorProfile | None = None) -> list[BerryTrial]:
+    """``n`` arm-held berry tests rendered by the twin on ``profile`` (default ``ideal``), each
+    through the pose pipeline."""
+    profile = profile or load_profile("ideal")
     crop = load_crop("blackberry")
     rng = np.random.default_rng(seed)
     trials = []
     for i in range(n):
         scene, tilt = held_berry_scene(rng, leaves=leaves, max_tilt=max_tilt)
-        r = render(scene, "d415", seed=seed * 100003 + i)
+        world = twin_start(scene, profile, seed * 100003 + i)
+        r = world.render("d415", seed=seed * 100003 + i)
+        T_true = world.camera_pose(scene.camera("d415"), None)
         inst = r.instances[0]
         det = detection_from_render(r, 0, margin_px)
         if det is None:
@@ -140,22 +172,26 @@ def run_berry_trials(n: int, seed: int, *, leaves: bool = True, margin_px: int =
         cos = float(p.axis @ true_axis)
         trials.append(BerryTrial(
             tilt, True, "", abs(cos), cos > 0, p.confidence, 1e3 * float(np.linalg.norm(p.center - true_centre)),
-            1e3 * float(np.linalg.norm(out.points.mean(axis=0) - true_centre)), end_on, inst.visibility, ms))
+            1e3 * float(np.linalg.norm(out.points.mean(axis=0) - true_centre)), end_on, inst.visibility, ms,
+            base_centre_error_mm(p.center, r.T_base_camera, true_centre, T_true)))
     return trials
 
 
 def run_bush_trials(scenes: int, seed: int, *, margin_px: int = DEFAULT_MARGIN_PX,
-                    min_visibility: float = 0.3) -> list[BerryTrial]:
+                    min_visibility: float = 0.3, profile: ErrorProfile | None = None) -> list[BerryTrial]:
     """Every berry of ``scenes`` random twin bushes (canes, leaves in front and behind, tilts
-    0..pi) that shows at least ``min_visibility`` of itself, through the pose pipeline."""
-    from services.twin.render import render
+    0..pi) that shows at least ``min_visibility`` of itself, through the pose pipeline, on
+    ``profile`` (default ``ideal``)."""
     from services.twin.scene import random_bush_scene
 
+    profile = profile or load_profile("ideal")
     crop = load_crop("blackberry")
     trials = []
     for k in range(scenes):
         scene = random_bush_scene(seed * 7919 + k)
-        r = render(scene, "d415", seed=seed * 7919 + k)
+        world = twin_start(scene, profile, seed * 7919 + k)
+        r = world.render("d415", seed=seed * 7919 + k)
+        T_true = world.camera_pose(scene.camera("d415"), None)
         for i, inst in enumerate(r.instances):
             if inst.visibility < min_visibility:
                 continue
@@ -174,7 +210,8 @@ def run_bush_trials(scenes: int, seed: int, *, margin_px: int = DEFAULT_MARGIN_P
             trials.append(BerryTrial(
                 berry.tilt_rad, True, "", abs(cos), cos > 0, p.confidence,
                 1e3 * float(np.linalg.norm(p.center - true_centre)),
-                1e3 * float(np.linalg.norm(out.points.mean(axis=0) - true_centre)), end_on, inst.visibility))
+                1e3 * float(np.linalg.norm(out.points.mean(axis=0) - true_centre)), end_on, inst.visibility,
+                base_mm=base_centre_error_mm(p.center, r.T_base_camera, true_centre, T_true)))
     return trials
 
 
@@ -187,15 +224,18 @@ class FlowerTrial:
     diameter_error_mm: float = float("nan")
 
 
-def run_flower_trials(scenes: int, seed: int, margin_px: int = 8) -> list[FlowerTrial]:
-    """Plucking-point errors (base frame) on ``scenes`` random twin flower benches (ZED2)."""
-    from services.twin.render import render
+def run_flower_trials(scenes: int, seed: int, margin_px: int = 8,
+                      profile: ErrorProfile | None = None) -> list[FlowerTrial]:
+    """Plucking-point errors (base frame: the estimate placed with the camera pose the pipeline is
+    told, against the true cut point) on ``scenes`` random twin flower benches (ZED2) on
+    ``profile`` (default ``ideal``)."""
     from services.twin.scene import random_flower_scene
 
+    profile = profile or load_profile("ideal")
     out = []
     for k in range(scenes):
         scene = random_flower_scene(seed * 1009 + k)
-        r = render(scene, "zed2", seed=seed * 1009 + k)
+        r = twin_start(scene, profile, seed * 1009 + k).render("zed2", seed=seed * 1009 + k)
         for i, inst in enumerate(r.instances):
             det = detection_from_render(r, i, margin_px, f"d{i}")
             if det is None:
@@ -211,12 +251,19 @@ def run_flower_trials(scenes: int, seed: int, margin_px: int = 8) -> list[Flower
     return out
 
 
+def p95(values) -> float:
+    """The 95th percentile of ``values`` (nan when there are none)."""
+    v = np.asarray(values, float)
+    return float(np.percentile(v, 95)) if v.size else float("nan")
+
+
 def summarise(trials: list[BerryTrial]) -> dict[str, float]:
     """The protocol's figures over the trials that produced a pose."""
     ok = [t for t in trials if t.ok]
     cos = np.array([t.abs_cos for t in ok])
     ce = np.array([t.centre_mm for t in ok])
     cc = np.array([t.centroid_mm for t in ok])
+    base = np.array([t.base_mm for t in ok])
     conf = np.array([t.confidence for t in ok])
     direction = np.array([t.direction_ok for t in ok])
     end_on = np.array([t.end_on for t in ok])
@@ -230,6 +277,7 @@ def summarise(trials: list[BerryTrial]) -> dict[str, float]:
         "n_end_on": int(end_on.sum()),
         "low_conf_end_on": float(np.mean(conf[end_on] < 0.5)) if end_on.any() else float("nan"),
         "ellipsoid_mm": float(np.median(ce)), "ellipsoid_sd_mm": float(np.std(ce)),
+        "ellipsoid_p95_mm": p95(ce), "base_mm": float(np.median(base)), "base_p95_mm": p95(base),
         "centroid_mm": float(np.median(cc)), "centroid_sd_mm": float(np.std(cc)),
         "ms_median": float(np.nanmedian([t.ms for t in ok])) if any(np.isfinite(t.ms) for t in ok) else float("nan"),
     }
@@ -266,11 +314,23 @@ def plot(trials: list[BerryTrial], path: Path) -> Path:
     return path
 
 
+#: A flower counts as unoccluded when at least this share of it is visible.
+UNOCCLUDED_VISIBILITY = 0.95
+
+
+def unoccluded_flowers(flowers: list[FlowerTrial]) -> list[FlowerTrial]:
+    """The unoccluded flowers that produced a plucking point (the ones the flower figures judge)."""
+    return [f for f in flowers if f.visibility >= UNOCCLUDED_VISIBILITY and f.ok]
+
+
 def report_markdown(s: dict, flowers: list[FlowerTrial], *, seed: int, leaves: bool, margin_px: int,
-                    machine: str, png: str, bush: dict | None = None, narrow: tuple[int, dict] | None = None) -> str:
+                    machine: str, png: str, bush: dict | None = None, narrow: tuple[int, dict] | None = None,
+                    profile: ErrorProfile | None = None) -> str:
     """The section's Markdown: our figures beside the reference study's."""
-    unocc = [f for f in flowers if f.visibility >= 0.95]
-    f_ok = [f for f in unocc if f.ok]
+    from services.integration.result_parts import profile_label
+
+    profile = profile or load_profile("ideal")
+    f_ok = unoccluded_flowers(flowers)
     within = float(np.mean([f.error_mm <= 5.0 for f in f_ok])) if f_ok else float("nan")
     f_err = np.array([f.error_mm for f in f_ok]) if f_ok else np.array([np.nan])
     lines = [
@@ -278,7 +338,7 @@ def report_markdown(s: dict, flowers: list[FlowerTrial], *, seed: int, leaves: b
         "",
         f"Arm-held 45x24 mm replica at {s['n']} random poses (tilt 0..3pi/4 from hanging), twin D415 depth noise, "
         f"occluding leaves {'on' if leaves else 'off'}, seed {seed}, depth window margin {margin_px} px. "
-        f"Poses produced: {s['n_pose']}/{s['n']}. Machine: {machine}.",
+        f"Poses produced: {s['n_pose']}/{s['n']}. Twin error profile {profile_label(profile)}. Machine: {machine}.",
         "",
         "| figure | this stack | reference study |",
         "|---|---|---|",
@@ -286,6 +346,8 @@ def report_markdown(s: dict, flowers: list[FlowerTrial], *, seed: int, leaves: b
         f"| tests with \\|cos\\| > 0.9 | {100 * s['share_cos_09']:.0f} % | {100 * THESIS['share_cos_09']:.0f} % |",
         f"| centre error, spheroid centre: median (sd) | {s['ellipsoid_mm']:.2f} mm ({s['ellipsoid_sd_mm']:.2f}) | "
         f"{THESIS['ellipsoid_mm']} mm ({THESIS['ellipsoid_sd_mm']}) |",
+        f"| centre error, spheroid centre in the base frame: median (p95) | {s['base_mm']:.2f} mm "
+        f"({s['base_p95_mm']:.2f}) | - |",
         f"| centre error, cloud centroid: median (sd) | {s['centroid_mm']:.2f} mm ({s['centroid_sd_mm']:.2f}) | "
         f"{THESIS['centroid_mm']} mm ({THESIS['centroid_sd_mm']}) |",
         f"| direction wrong (all poses) | {100 * s['direction_wrong']:.1f} % | not reported (failure case 6.9c) |",
@@ -321,34 +383,117 @@ def report_markdown(s: dict, flowers: list[FlowerTrial], *, seed: int, leaves: b
 
 def write_part(name: str, markdown: str) -> Path:
     """Store one part of the pose section (``bench/results/pose.<name>.part``) and rebuild the
-    ``pose`` section from all parts, so the eval and the timing benchmark never overwrite each other."""
-    from services.integration.tables import results_dir, write_section
+    ``pose`` section from all parts, so the eval, its profile runs and the timing benchmark never
+    overwrite each other."""
+    from services.integration.result_parts import write_part as write_section_part
 
-    results = results_dir()
-    results.mkdir(parents=True, exist_ok=True)
-    (results / f"pose.{name}.part").write_text(markdown.rstrip() + "\n")
-    parts = [p.read_text().rstrip() for p in sorted(results.glob("pose.*.part"))]
-    return write_section("pose", "## Pose\n\n" + "\n\n".join(parts))
+    return write_section_part("pose", "## Pose", name, markdown)
+
+
+#: The profile parameters this evaluation applies (the camera's and the plant's).
+POSE_PARAMETERS = ("handeye_translation_sigma_m", "handeye_rotation_sigma_rad", "depth_scale_sigma",
+                   "berry_size_sigma")
+
+
+@dataclass
+class ProfileRun:
+    """The arm-held protocol and the flower bench under one profile."""
+
+    profile: ErrorProfile
+    berries: dict
+    flowers: list[FlowerTrial]
+
+
+def run_profile(profile: ErrorProfile, n: int, seed: int, *, leaves: bool = True, margin_px: int = DEFAULT_MARGIN_PX,
+                flower_scenes: int = 10) -> ProfileRun:
+    """The berry protocol (``n`` tests) and ``flower_scenes`` flower benches on ``profile``."""
+    return ProfileRun(profile, summarise(run_berry_trials(n, seed, leaves=leaves, margin_px=margin_px, profile=profile)),
+                      run_flower_trials(flower_scenes, seed, profile=profile))
+
+
+def comparison_markdown(runs: list[ProfileRun], *, seed: int, leaves: bool, margin_px: int, machine: str,
+                        load: float) -> str:
+    """The profiles side by side, same seeds and scenes: the figures that a profile's camera and
+    plant errors move, and the parameters applied."""
+    from services.integration.result_parts import applied_parameters, profile_label
+
+    names = " beside ".join(f"`{r.profile.name}`" for r in runs[::-1])
+    other = runs[-1].profile
+    head = "| figure | " + " | ".join(profile_label(r.profile) for r in runs) + " |"
+
+    def row(label: str, cell) -> str:
+        return f"| {label} | " + " | ".join(cell(r) for r in runs) + " |"
+
+    def flowers(r: ProfileRun) -> str:
+        err = np.array([f.error_mm for f in unoccluded_flowers(r.flowers)])
+        return f"{np.median(err):.2f} / {p95(err):.2f} mm (n {err.size})" if err.size else "no flower"
+
+    lines = [
+        f"### Pose accuracy on twin profile {names} (`harvest eval-pose --profile {other.name}`)",
+        "",
+        f"The arm-held protocol above and the flower bench on the same seeds and scenes (seed {seed}, leaves "
+        f"{'on' if leaves else 'off'}, depth window margin {margin_px} px), each test a fresh twin start, so a "
+        "fresh draw of the profile's hand-eye residual, depth scale error and berry size. Base frame: the "
+        "estimate placed with the camera pose the pipeline is told (the calibration's) against the truth; "
+        f"camera frame: the study's protocol. Machine: {machine}; load average {load:.1f} at the end.",
+        "",
+        head,
+        "|---|" + "---|" * len(runs),
+        row("tests (poses produced)", lambda r: f"{r.berries['n']} ({r.berries['n_pose']})"),
+        row("median \\|cos\\| estimated vs true axis", lambda r: f"{r.berries['median_cos']:.4f}"),
+        row("tests with \\|cos\\| > 0.9", lambda r: f"{100 * r.berries['share_cos_09']:.0f} %"),
+        row("direction wrong", lambda r: f"{100 * r.berries['direction_wrong']:.1f} %"),
+        row("spheroid centre error, camera frame: median / p95",
+            lambda r: f"{r.berries['ellipsoid_mm']:.2f} / {r.berries['ellipsoid_p95_mm']:.2f} mm"),
+        row("**spheroid centre error, base frame: median / p95**",
+            lambda r: f"**{r.berries['base_mm']:.2f} / {r.berries['base_p95_mm']:.2f} mm**"),
+        row("flower plucking point error, base frame (unoccluded): median / p95",  flowers),
+        "",
+        applied_parameters(other, POSE_PARAMETERS),
+        "Not in any profile, so not applied (services/twin/README.md lists them): the D415's intrinsic error "
+        "and a subsurface-scattering depth bias on drupelets. The flowers' calyx scatter "
+        "(`calyx_residual_sd_<species>_m`) moves where the calyx truly is, not the research's line the pose "
+        "stage estimates and is judged against here; the flower bench grades its cuts "
+        "(`harvest bench --grid flowers --profile field`).",
+    ]
+    return "\n".join(lines)
 
 
 def main(n: int = 110, seed: int = 0, out_dir: Path | None = None, leaves: bool = True, write: bool = True,
          margin_px: int = DEFAULT_MARGIN_PX, flower_scenes: int = 10, bush_scenes: int = 10,
-         narrow_margin_px: int | None = 4) -> int:
-    """Run the protocol, print the table, write the PNG and (``write``) the BENCHMARKS section."""
+         narrow_margin_px: int | None = 4, profile: str = "ideal") -> int:
+    """Run the protocol, print the table, write the PNG and (``write``) the BENCHMARKS section.
+    On ``ideal`` the full report (part ``eval``); on another profile that profile beside ``ideal``
+    on the same seeds (part ``profile-<name>``)."""
+    import os
+
+    from services.integration.result_parts import beside_ideal
     from services.integration.tables import CHECKOUT_RESULTS, machine, results_dir
 
-    trials = run_berry_trials(n, seed, leaves=leaves, margin_px=margin_px)
-    flowers = run_flower_trials(flower_scenes, seed)
-    bush = summarise(run_bush_trials(bush_scenes, seed, margin_px=margin_px)) if bush_scenes else None
+    profiles = beside_ideal(profile)
+    error_profile = profiles[-1]
+    if len(profiles) > 1:
+        runs = [run_profile(p, n, seed, leaves=leaves, margin_px=margin_px, flower_scenes=flower_scenes)
+                for p in profiles]
+        md = comparison_markdown(runs, seed=seed, leaves=leaves, margin_px=margin_px, machine=machine(),
+                                 load=os.getloadavg()[0])
+        print(md)
+        if write:
+            write_part(f"profile-{error_profile.name}", md)
+        return 0
+    trials = run_berry_trials(n, seed, leaves=leaves, margin_px=margin_px, profile=error_profile)
+    flowers = run_flower_trials(flower_scenes, seed, profile=error_profile)
+    bush = summarise(run_bush_trials(bush_scenes, seed, margin_px=margin_px, profile=error_profile)) if bush_scenes else None
     narrow = None
     if narrow_margin_px is not None:
-        narrow = (narrow_margin_px, summarise(run_berry_trials(n, seed, leaves=leaves, margin_px=narrow_margin_px)))
+        narrow = (narrow_margin_px, summarise(run_berry_trials(n, seed, leaves=leaves, margin_px=narrow_margin_px,
+                                                               profile=error_profile)))
     s = summarise(trials)
     out = Path(out_dir) if out_dir else results_dir()
     png = plot(trials, out / "pose_eval.png")
     md = report_markdown(s, flowers, seed=seed, leaves=leaves, margin_px=margin_px, machine=machine(),
                          png=f"bench/results/{png.name}" if out == CHECKOUT_RESULTS else str(png), bush=bush,
-                         narrow=narrow)
+                         narrow=narrow, profile=error_profile)
     print(md)
     if write:
         write_part("eval", md)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.common.tool_frames import tool_goal_for
 from services.motion import planning
 
 #: Kinds that continue an executed approach of the same target.
@@ -142,13 +143,15 @@ class PlannedMotion:
 
 
 def plan_for(robot, kind: str, T_goal: np.ndarray | None, item_length_m: float, q0: np.ndarray,
-             ctx: TargetContext | None, tolerance: planning.ApproachTolerance | None = None) -> PlannedMotion:
-    """Plan ``kind`` from joints ``q0`` (radians): the approach's cubic path to T; a recentre's
+             ctx: TargetContext | None, tolerance: planning.ApproachTolerance | None = None,
+             T_slide: np.ndarray | None = None) -> PlannedMotion:
+    """Plan ``kind`` from joints ``q0`` (radians): the approach's cubic path to T (ending where
+    the ingestion to ``T_slide``, default T, plans clear of singularities); a recentre's
     line to the new pre-grasp; the ingestion's line P -> T (the context's T unless one is
     given); the detach's line T -> T'; the joint moves to the discard and home poses. The
     continuations need ``ctx`` (checked by :func:`continuation_refusal` first)."""
     if kind == "approach":
-        path = planning.plan_approach(robot, T_goal, item_length_m, q0, tolerance=tolerance)
+        path = planning.plan_approach(robot, T_goal, item_length_m, q0, tolerance=tolerance, T_slide=T_slide)
         if path.ok and path.T_grasp is not None:  # aligned, or tilted within ``tolerance``
             return PlannedMotion(path, path.T_grasp, path.T_pre, path.deviation_rad)
         return PlannedMotion(path, T_goal, planning.pre_grasp_pose(T_goal, item_length_m))
@@ -162,3 +165,24 @@ def plan_for(robot, kind: str, T_goal: np.ndarray | None, item_length_m: float, 
         return PlannedMotion(planning.plan_line(robot, ctx.T_grasp, T_goal, q0, kind="detach"), T_goal, None)
     q_goal = robot.discard_q if kind == "discard" else robot.home
     return PlannedMotion(planning.plan_joint_move(robot, q0, q_goal, kind=kind), None, None)
+
+
+def frame_goals(model, tool_frame: str, *goals: np.ndarray | None) -> list[np.ndarray | None] | str:
+    """The planning tool's goals (4x4, m) for poses ``goals`` of the description's further tool
+    frame ``tool_frame`` ("" : the planning tool's own, returned as they are), or why there are
+    none (a frame the description does not have). The one place a further frame's offset is read:
+    the description the motion service loaded (``model``, a KinematicModel)."""
+    if not tool_frame:
+        return list(goals)
+    try:
+        T_tool_frame = model.T_tool_frame(tool_frame)
+    except KeyError as exc:
+        return str(exc.args[0])
+    return [None if T is None else tool_goal_for(T, T_tool_frame) for T in goals]
+
+
+def in_frame(model, tool_frame: str, T_tool: np.ndarray | None) -> np.ndarray | None:
+    """A planning-tool pose (4x4, m) as the pose of further tool frame ``tool_frame`` ("" : as it is)."""
+    if T_tool is None or not tool_frame:
+        return T_tool
+    return np.asarray(T_tool, dtype=np.float64) @ model.T_tool_frame(tool_frame)

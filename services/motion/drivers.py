@@ -177,6 +177,10 @@ class DriverTiming:
     max_resends: int = 2
     #: Two readings this close (rad) mean the arm is at rest.
     settle_rad: float = math.radians(0.02)
+    #: The step of the arm's angle report (rad): 0.01 deg, the protocol's int16 of degrees x 100
+    #: (pymycobot ``_angle2int``). Readings that stay on one step show a joint slower than the
+    #: rest speed sooner than the two-reading rule (services.motion.publication.RestRule).
+    reading_resolution_rad: float = math.radians(1.0 / P.ANGLE_UNITS_PER_DEG)
     #: Run-on bound: while executing a path the arm is never commanded further ahead of where it
     #: is than this much motion time at the commanded speed, so an arm whose commander died
     #: stops within it (see docs/motion.md, "Bounded run-on").
@@ -189,6 +193,8 @@ class DriverTiming:
 #: The query that fences off late answers after a failed request (see ``resync_timeout_s``). Its
 #: answer carries no state the driver reports, so a fence answer that arrives late misleads nothing.
 FENCE = P.Command.IS_CONTROLLER_CONNECTED
+#: STOP, sent at once by :meth:`MyCobotDriver.stop` (its acknowledgement is taken by the next exchange).
+STOP_FRAME = P.encode_frame(P.Command.STOP)
 
 
 class MyCobotDriver:
@@ -221,6 +227,8 @@ class MyCobotDriver:
         self._estop = threading.Event()
         self._estop_reason = ""
         self._last_write = 0.0
+        #: A STOP went out from :meth:`stop` and its acknowledgement is not read yet.
+        self._stop_unacked = False
         self._closed = False
         self._desync = False  # an answer may still be on its way: fence before the next request
         self._powered = False  # power_on was asked for: asked again after a reopen
@@ -363,7 +371,22 @@ class MyCobotDriver:
                 self._pending.extend(self._parser.feed(chunk))
                 self.stats["garbage_bytes"] += self._parser.discarded - before
 
+    def _take_stop_ack(self) -> None:
+        """A STOP sent without waiting (:meth:`stop`) is acknowledged within milliseconds: wait
+        for that acknowledgement, at most to the end of the pacing interval, rather than always
+        waiting the interval out, since an answered frame needs no pacing behind it (a stop's
+        first reading comes sooner). Caller holds ``_io``."""
+        if not self._stop_unacked:
+            return
+        self._stop_unacked = False
+        if not self.timing.acknowledged:
+            return
+        deadline = self._last_write + self.timing.command_interval_s
+        if self._read_reply(STOP_FRAME, P.ACK_DATA_LENGTH, deadline) is not None:
+            self._last_write = 0.0
+
     def _exchange(self, request: bytes, data_len: int, timeout_s: float) -> P.Frame | None:
+        self._take_stop_ack()
         self._flush_input()
         self._write(request)
         reply = self._read_reply(request, data_len, time.monotonic() + timeout_s)
@@ -484,9 +507,10 @@ class MyCobotDriver:
         return SentCommand(frame, tuple(degrees), speed, status)
 
     def stop(self) -> None:
-        """STOP now, without waiting for a request in flight (its acknowledgement is skipped by
-        whoever reads next)."""
-        self._write(P.encode_frame(P.Command.STOP))
+        """STOP now, without waiting for a request in flight (the next exchange takes its
+        acknowledgement, or skips it)."""
+        self._write(STOP_FRAME)
+        self._stop_unacked = True
 
     def stop_confirmed(self) -> bool:
         """STOP, resent until the controller acknowledges it; True when it did."""
@@ -613,7 +637,10 @@ def execute_path(driver: ArmDriver, waypoints: np.ndarray, speed_fraction: float
             if on_step is not None:
                 on_step(k, out)
             try:
-                driver.stop()
+                # Under the e-stop its STOP went out as it latched; another would only hold the
+                # link (20 ms pacing behind it) from the reads that tell the arm has come to rest.
+                if not driver.estopped:
+                    driver.stop()
             except ArmError:
                 pass
             return PathOutcome(False, done, total, out.q_final, time.monotonic() - t0,

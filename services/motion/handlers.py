@@ -141,9 +141,13 @@ class MotionHandlers:
         if refusal:
             self.counters["refused"] += 1
             return self._plan_failed(req, refusal, -1, t0)
-        T_goal = None if req.T_base_goal is None else np.asarray(req.T_base_goal)
+        goals = C.frame_goals(self.robot.model, req.tool_frame, req.T_base_goal, req.T_base_slide)
+        if isinstance(goals, str):
+            return ErrorReply(code="bad_request", message=goals)
+        T_goal, T_slide = goals
         tolerance = ApproachTolerance(req.approach_cone_rad, req.approach_roll_rad)
-        planned = C.plan_for(self._robot_for(req), req.kind, T_goal, req.item_length_m, q0, ctx, tolerance=tolerance)
+        planned = C.plan_for(self._robot_for(req), req.kind, T_goal, req.item_length_m, q0, ctx, tolerance=tolerance,
+                             T_slide=T_slide if req.kind == "approach" else None)
         if not planned.result.ok:
             log.info("plan %s for %s failed: %s", req.kind, req.target_id, planned.result.reason)
             return self._plan_failed(req, planned.result.reason, planned.result.checkpoint, t0)
@@ -156,7 +160,8 @@ class MotionHandlers:
         return PlanResult(header=Header(source=SERVICE), plan_id=plan_id, target_id=req.target_id, kind=req.kind,
                           ok=True, waypoints=planned.result.waypoints, planning_ms=(time.perf_counter() - t0) * 1e3,
                           approach_deviation_rad=planned.deviation_rad,
-                          T_base_grasp=planned.T_goal if req.kind == "approach" else None)
+                          T_base_grasp=C.in_frame(self.robot.model, req.tool_frame, planned.T_goal)
+                          if req.kind == "approach" else None)
 
     # -- execute -----------------------------------------------------------------------------
     def execute(self, req: ExecuteRequest, source: str = "") -> ExecuteResult | ErrorReply:

@@ -2,9 +2,9 @@
 
 While a plan executes, the driver's own confirmation reads are the freshest and no extra
 traffic goes to the arm: each goes out as it is taken. After the plan (an arrival, an e-stop, an
-abort) the arm is read every poll until it is seen at rest, and the state saying so goes out at
-once; at rest the joints are looked at ``rate_hz``: a plan's or execute's reading taken since
-the last look, else a fresh read. An e-stop goes out as soon as it latches
+abort) the arm is read afresh at once, then whenever a rest window is due, until it is seen at
+rest, and the state saying so goes out at once; at rest the joints are looked at ``rate_hz``: a
+plan's or execute's reading taken since the last look, else a fresh read. An e-stop goes out as soon as it latches
 (:meth:`JointStates.wake`). The rules are :mod:`services.motion.publication`'s. Every
 :class:`JointState` also carries the arm link (up, last error, reopen count), the target whose
 approach motion executed (the gripper's approach-before-grab interlock reads it), why an
@@ -46,14 +46,16 @@ class JointStates:
     while the arm moves, at once on a change of motion or e-stop, and at ``rate_hz`` at rest.
     ``executing`` is set while a plan runs; ``context()`` gives (approached target, refusal) and
     ``goal()`` the joint target (radians) of the motion in flight (None when none) for each state.
-    The rest rule (``settle_rad`` over ``poll_interval_s``) is the driver's own (its ``timing``)."""
+    The rest rule (``settle_rad`` over ``poll_interval_s``, or one step of its report held as
+    long) is the driver's own (its ``timing``)."""
 
     def __init__(self, bus, driver, robot, rate_hz: float, executing: threading.Event,
                  context: Callable[[], tuple[str, str]], goal: Callable[[], np.ndarray | None] = lambda: None):
         self.driver, self.robot, self.joint_names, self.rate_hz = driver, robot, robot.joint_names, rate_hz
         self._executing, self._context, self._goal = executing, context, goal
         timing = getattr(driver, "timing", None) or DriverTiming()
-        self.settle_rad, self.settle_s = float(timing.settle_rad), float(timing.poll_interval_s)
+        self.rule = pub.RestRule(float(timing.settle_rad), float(timing.poll_interval_s),
+                                 float(getattr(timing, "reading_resolution_rad", DriverTiming.reading_resolution_rad)))
         self._pub = bus.publisher(bus.keys.joint_states(), JointState)
         self._last_q: np.ndarray | None = None
         self._lock = threading.Lock()
@@ -63,6 +65,7 @@ class JointStates:
         self._watch = pub.Watch()
         self._seen_reading: object = None  # the driver's last reading the loop has looked at
         self._looked_at = time.monotonic()  # when (s) the loop's last reading was begun
+        self._commanded = False  # whether the last look found the executor commanding the arm
         #: Looks at rest that took a query's reading instead of reading the arm again.
         self.shared_looks = 0
         self._last_goal: np.ndarray | None = None  # the goal of the motion the arm may still be ending
@@ -142,34 +145,37 @@ class JointStates:
         """One look at the arm: the driver's newest reading while a plan runs, else (the e-stop
         latched: the executor reads no more) a fresh read."""
         executing, estopped = self._executing.is_set(), self.driver.estopped
-        if pub.commanding(executing, estopped):
+        commanded, self._commanded = self._commanded, pub.commanding(executing, estopped)
+        if self._commanded:
+            begun_s = self.driver.last_reading_at  # its time first, as below
             q = getattr(self.driver, "last_reading", None)
             new = q is not None and q is not self._seen_reading
             self._seen_reading = q
             if new:
                 self.note(q)
+            return pub.Look(q=q, new=new, at_s=time.monotonic(), executing=executing, estopped=estopped,
+                            begun_s=begun_s)
+        # Its time first: the driver sets the reading before its time, so a time that is new
+        # here comes with a reading at least as new. Right after the executor stopped
+        # commanding the arm its last reading may predate the STOP: the arm is read afresh.
+        reading_at = self.driver.last_reading_at
+        q = getattr(self.driver, "last_reading", None)
+        if q is not None and q is not self._seen_reading and reading_at >= self._looked_at and not commanded:
+            # A plan's or execute's start check read the arm since the last look: that is this
+            # look's reading, and the link stays free for the next query's own read.
+            self.note(q)
+            self.shared_looks += 1
+            begun_s, new = reading_at, True  # asked then, answered by now
+            self._looked_at = reading_at
         else:
-            # Its time first: the driver sets the reading before its time, so a time that is new
-            # here comes with a reading at least as new.
-            reading_at = self.driver.last_reading_at
-            q = getattr(self.driver, "last_reading", None)
-            if q is not None and q is not self._seen_reading and reading_at >= self._looked_at:
-                # A plan's or execute's start check read the arm since the last look: that is this
-                # look's reading, and the link stays free for the next query's own read.
-                self.note(q)
-                self.shared_looks += 1
-                at_s, new = reading_at, True  # the rest rule times it from when its read began
-                self._looked_at = at_s
-            else:
-                self._looked_at = time.monotonic()
-                q = self.read_fresh()
-                new = q is not None
-                if q is None:
-                    q = self.current(fresh=False)
-                at_s = time.monotonic()
-            self._seen_reading = getattr(self.driver, "last_reading", None)
-            return pub.Look(q=q, new=new, at_s=at_s, executing=executing, estopped=estopped)
-        return pub.Look(q=q, new=new, at_s=time.monotonic(), executing=executing, estopped=estopped)
+            begun_s = self._looked_at = time.monotonic()
+            q = self.read_fresh()
+            new = q is not None
+            if q is None:
+                q = self.current(fresh=False)
+        self._seen_reading = getattr(self.driver, "last_reading", None)
+        return pub.Look(q=q, new=new, at_s=time.monotonic(), executing=executing, estopped=estopped,
+                        begun_s=begun_s if new else None)
 
     def read_fresh(self, since: float | None = None) -> np.ndarray | None:
         """A reading taken now (radians), None when the arm does not answer. With ``since`` (s,
@@ -188,11 +194,10 @@ class JointStates:
         idle_period_s = 1.0 / self.rate_hz
         while not self._stop.is_set():
             look = self._look()
-            self._watch, reason = pub.observe(self._watch, look, settle_rad=self.settle_rad, settle_s=self.settle_s,
-                                              idle_period_s=idle_period_s)
+            self._watch, reason = pub.observe(self._watch, look, rule=self.rule, idle_period_s=idle_period_s)
             if reason:
                 self.publish(look.q, reason)
             wait_s = pub.next_look_s(self._watch, self._executing.is_set(), self.driver.estopped, time.monotonic(),
-                                     settle_s=self.settle_s, idle_period_s=idle_period_s)
+                                     rule=self.rule, idle_period_s=idle_period_s)
             if self._wake.wait(wait_s):
                 self._wake.clear()

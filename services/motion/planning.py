@@ -68,6 +68,16 @@ TOLERANCE_ROLL_STEPS = 2
 #: pre-grasp point farther out along the tilted axis can clear what blocks the nearer one. Never
 #: shorter than the item length: the tube's mouth must start clear of the item's tip.
 TOLERANCE_EXTRA_STANDOFFS_M = (0.0, 0.015)
+#: The slide onto an item (the ingestion line an approach must leave plannable) keeps this far from
+#: a singularity: the smallest singular value of the tool's body Jacobian at every sample of the
+#: slide, its angular rows weighted by the IK's own weighting of orientation against position
+#: (services.motion.ik.ORIENTATION_WEIGHT_M, m per radian) so that it is one length per radian
+#: (m/rad). Below it, a line step of LINE_STEP_M in the worst direction could need more
+#: than LINE_MAX_JUMP_RAD of joint motion: the line planner's own jump limit, so the bound is where
+#: its check stops being reliable, not a tuned margin. A slide that passes the jump check only
+#: because its own direction avoids the near-singular one is refused too: executed from the arm's
+#: actual joints (within the start tolerance of the plan's) it may flip branch.
+SLIDE_MIN_SINGULAR_M_PER_RAD = LINE_STEP_M / LINE_MAX_JUMP_RAD
 #: Candidates whose pre-grasp pose passes the quick IK check and get a full approach plan, at most
 #: (each full plan costs tens of milliseconds; the search must stay within its time budget).
 TOLERANCE_MAX_FULL_PLANS = 6
@@ -339,7 +349,8 @@ def tolerance_candidates(T_grasp: np.ndarray, item_length_m: float, tolerance: A
 
 
 def search_tolerance(robot, q0: np.ndarray, T_grasp: np.ndarray, item_length_m: float, tolerance: ApproachTolerance,
-                     checkpoints: int = APPROACH_CHECKPOINTS) -> JointPath | Unreachable:
+                     checkpoints: int = APPROACH_CHECKPOINTS,
+                     T_slide: np.ndarray | None = None) -> JointPath | Unreachable:
     """The approach with the least deviation within ``tolerance`` (see
     :func:`tolerance_candidates`). Every candidate's pre-grasp pose gets a quick IK check first,
     all in one batch (:func:`~services.motion.ik.reach_poses`); of those it reaches, in order, at most
@@ -365,9 +376,10 @@ def search_tolerance(robot, q0: np.ndarray, T_grasp: np.ndarray, item_length_m: 
             closest = (float(reach.position_error_m[k_near]), ring[k_near])
         for k in np.nonzero(reach.ok)[0]:
             cand = ring[k]
-            path = _plan_aligned(robot, q0, cand.T_grasp, cand.T_pre, checkpoints)
+            slide = None if T_slide is None else tilted_slide(T_slide, T_grasp, cand.T_grasp)
+            path = _plan_aligned(robot, q0, cand.T_grasp, cand.T_pre, checkpoints, slide)
             if path.ok:
-                path = _detach_plans(robot, path, cand.T_grasp, T_grasp, item_length_m)
+                path = _detach_plans(robot, path, cand.T_grasp, T_grasp, item_length_m, T_slide)
             if path.ok:
                 return replace(path, T_grasp=cand.T_grasp, T_pre=cand.T_pre, deviation_rad=cand.deviation_rad,
                                roll_rad=cand.roll_rad)
@@ -388,7 +400,7 @@ def search_tolerance(robot, q0: np.ndarray, T_grasp: np.ndarray, item_length_m: 
 
 
 def plan_approach(robot, T_grasp: np.ndarray, item_length_m: float, q_start, checkpoints: int = APPROACH_CHECKPOINTS,
-                  tolerance: "ApproachTolerance | None" = None):
+                  tolerance: "ApproachTolerance | None" = None, T_slide: np.ndarray | None = None):
     """Approach: from the tool pose at ``q_start`` along the cubic to the pre-grasp point P (T
     moved back by ``item_length_m`` along its tool z), orientation turning smoothly to T's, ending
     at P aligned with T. Every one of the ``checkpoints`` is solved and collision-checked, and so
@@ -396,7 +408,10 @@ def plan_approach(robot, T_grasp: np.ndarray, item_length_m: float, q_start, che
 
     The end configuration is chosen first: among the distinct IK branches of P (nearest to
     ``q_start`` first), the first from which the straight ingestion P -> T also plans and to which
-    the curve's checkpoints can be solved continuously. For an axisymmetric tool the orientation
+    the curve's checkpoints can be solved continuously. ``T_slide`` (4x4, m): the ingestion's goal
+    when it is not T itself (the flower cutter's sideways slide onto the stem): the approach then
+    ends only where that slide plans clear of singularities (:func:`plan_slide`), so a side of an
+    item whose slide cannot be planned is refused before the arm moves. For an axisymmetric tool the orientation
     turns to that branch's own roll about the tool axis (the roll is free, so the arm never spins
     the wrist for it). Returns :class:`JointPath` (waypoints: start + one per checkpoint) or
     :class:`Unreachable` with the last branch's reason.
@@ -408,22 +423,27 @@ def plan_approach(robot, T_grasp: np.ndarray, item_length_m: float, q_start, che
     if isinstance(q0, Unreachable):
         return q0
     T_grasp = np.asarray(T_grasp, dtype=np.float64)
+    T_slide = None if T_slide is None else np.asarray(T_slide, dtype=np.float64)
     P = pre_grasp_pose(T_grasp, item_length_m)
-    path = _plan_aligned(robot, q0, T_grasp, P, checkpoints)
+    path = _plan_aligned(robot, q0, T_grasp, P, checkpoints, T_slide)
     if path.ok:
         return replace(path, T_grasp=T_grasp, T_pre=P)
     if tolerance is None or not tolerance.searches(robot.tool_axisymmetric):
         return path
-    found = search_tolerance(robot, q0, T_grasp, item_length_m, tolerance, checkpoints)
+    found = search_tolerance(robot, q0, T_grasp, item_length_m, tolerance, checkpoints, T_slide)
     if found.ok:
         return found
     return Unreachable("approach", f"{path.reason}; within the tolerance: {found.reason}", path.checkpoint,
                        path.target)
 
 
-def _plan_aligned(robot, q0: np.ndarray, T_grasp: np.ndarray, P: np.ndarray, checkpoints: int):
-    """The approach ending at pre-grasp ``P`` aligned with grasp pose ``T_grasp`` (see
-    :func:`plan_approach`); JointPath or Unreachable."""
+def _plan_aligned(robot, q0: np.ndarray, T_grasp: np.ndarray, P: np.ndarray, checkpoints: int,
+                  T_slide: np.ndarray | None = None):
+    """The approach ending at pre-grasp ``P`` aligned with grasp pose ``T_grasp``, on a branch from
+    which the ingestion to ``T_grasp`` plans, or given ``T_slide`` the slide to it plans clear of
+    singularities (see :func:`plan_approach`); JointPath or Unreachable."""
+    guarded = T_slide is not None
+    T_slide = T_grasp if T_slide is None else T_slide
     branches = goal_branches(robot, P, q0)
     if not branches:
         return Unreachable("approach", f"pre-grasp pose unreachable: {robot.ik(P).reason}", checkpoints - 1, P)
@@ -434,51 +454,111 @@ def _plan_aligned(robot, q0: np.ndarray, T_grasp: np.ndarray, P: np.ndarray, che
     for q_pre in branches:
         T_pre = robot.fk(q_pre)
         # The grasp itself must be reachable from this branch, or the ingestion could never run.
-        ingestion = plan_line(robot, T_pre, T_grasp, q_pre, kind="ingestion")
+        ingestion = _slide_or_line(robot, T_pre, T_slide, q_pre, guarded)
         if not ingestion.ok:
             failure = failure or Unreachable("approach", f"grasp pose unreachable from the pre-grasp: {ingestion.reason}",
-                                             checkpoints, T_grasp)
+                                             checkpoints, T_slide)
             continue
         R_end = T_pre[:3, :3] if robot.tool_axisymmetric else T_grasp[:3, :3]
         rotations = _interpolate_rotations(T0[:3, :3], R_end, s)
         path = _solve_guided(robot, "approach", _poses(positions, rotations), q0, q_pre, s, APPROACH_MAX_JUMP_RAD)
-        if path.ok and _ingestion_plans(robot, path, T_grasp):
+        if path.ok and _ingestion_plans(robot, path, T_slide, guarded):
             return path
         if failure is None or "grasp pose unreachable" in failure.reason:
             failure = path if not path.ok else None
         for standoff in APPROACH_STANDOFFS_M:
             staged = _plan_staged(robot, q0, q_pre, T_pre, standoff, checkpoints)
-            if staged.ok and _ingestion_plans(robot, staged, T_grasp):
+            if staged.ok and _ingestion_plans(robot, staged, T_slide, guarded):
                 return staged
             if failure is None and not staged.ok:
                 failure = staged
     return failure or Unreachable("approach", "no approach ends on a branch from which the ingestion plans",
-                                  checkpoints, T_grasp)
+                                  checkpoints, T_slide)
 
 
 def _detach_plans(robot, path: JointPath, T_tilted: np.ndarray, T_requested: np.ndarray,
-                  item_length_m: float) -> JointPath | Unreachable:
-    """``path`` when, from where it ends, the ingestion to the tilted grasp ``T_tilted`` and then
-    the detach plan: the pull by ``item_length_m`` (m) along the item's growth axis (-z of the
-    requested ``T_requested``, the pose contract's T'), the tube keeping its tilt. Unreachable
+                  item_length_m: float, T_slide: np.ndarray | None = None) -> JointPath | Unreachable:
+    """``path`` when, from where it ends, the ingestion to the tilted grasp ``T_tilted`` (or to
+    the requested slide goal ``T_slide`` tilted alike) and then the detach plan: the pull by
+    ``item_length_m`` (m) along the item's growth axis (-z of the requested ``T_requested``, the
+    pose contract's T'), the tube keeping its tilt. Unreachable
     otherwise: a tilt that reaches the berry but cannot pull it off its stem is no approach."""
-    ingest = plan_line(robot, path.poses[-1], T_tilted, path.end, kind="ingestion")
+    T_ingest = T_tilted if T_slide is None else tilted_slide(T_slide, T_requested, T_tilted)
+    ingest = _slide_or_line(robot, path.poses[-1], T_ingest, path.end, T_slide is not None)
     if not ingest.ok:
         return Unreachable("approach", f"tilted: the ingestion would not plan: {ingest.reason}", ingest.checkpoint,
                            ingest.target)
-    T_detach = np.array(T_tilted, dtype=np.float64, copy=True)
+    T_detach = np.array(T_ingest, dtype=np.float64, copy=True)
     T_detach[:3, 3] = T_detach[:3, 3] - item_length_m * np.asarray(T_requested, dtype=np.float64)[:3, 2]
-    detach = plan_line(robot, T_tilted, T_detach, ingest.end, kind="detach")
+    detach = plan_line(robot, T_ingest, T_detach, ingest.end, kind="detach")
     if not detach.ok:
         return Unreachable("approach", f"tilted: the detach would not plan: {detach.reason}", detach.checkpoint,
                            detach.target)
     return path
 
 
-def _ingestion_plans(robot, path: "JointPath", T_grasp: np.ndarray) -> bool:
-    """True when the straight ingestion to ``T_grasp`` plans from where ``path`` ends (the
-    checkpoints may have settled on another branch than the one aimed at)."""
-    return plan_line(robot, path.poses[-1], T_grasp, path.end, kind="ingestion").ok
+def _ingestion_plans(robot, path: "JointPath", T_slide: np.ndarray, guarded: bool = False) -> bool:
+    """True when the straight ingestion to ``T_slide`` plans from where ``path`` ends (the
+    checkpoints may have settled on another branch than the one aimed at); ``guarded``: clear of
+    singularities too (:func:`plan_slide`)."""
+    return _slide_or_line(robot, path.poses[-1], T_slide, path.end, guarded).ok
+
+
+def _slide_or_line(robot, T_from: np.ndarray, T_to: np.ndarray, q_start, guarded: bool):
+    """:func:`plan_slide` when ``guarded`` (an approach given its slide's goal), else the plain
+    ingestion line (:func:`plan_line`): a berry's ingestion along the tube's own axis keeps the
+    checks it was benchmarked with."""
+    if guarded:
+        return plan_slide(robot, T_from, T_to, q_start)
+    return plan_line(robot, T_from, T_to, q_start, kind="ingestion")
+
+
+def singular_margin(robot, Q: np.ndarray) -> np.ndarray:
+    """The smallest singular value (m/rad) of the tool's body Jacobian at each configuration of
+    ``Q`` (K, n) radians, its angular rows weighted by services.motion.ik.ORIENTATION_WEIGHT_M (m
+    per rad) so every row is a length per radian of joint motion. For an axisymmetric tool the
+    roll about its own axis is no part of the task: its row is left out. Near 0 at a wrist or
+    shoulder singularity (a direction the tool cannot move in however fast the joints turn)."""
+    from services.motion.ik import ORIENTATION_WEIGHT_M
+
+    J = np.asarray(robot.body_jacobian(np.atleast_2d(Q)), dtype=np.float64)  # (K, 6, n): (omega, v)
+    J = J.copy()
+    J[:, :3, :] *= ORIENTATION_WEIGHT_M
+    if robot.tool_axisymmetric:
+        J = np.delete(J, 2, axis=1)  # the tool-frame omega_z row: the free roll
+    return np.linalg.svd(J, compute_uv=False)[:, -1]
+
+
+def singular_refusal(robot, path: "JointPath", min_margin: float = SLIDE_MIN_SINGULAR_M_PER_RAD) -> Unreachable | None:
+    """Refuse ``path`` when any of its waypoints lies within ``min_margin`` (m/rad, see
+    :func:`singular_margin`) of a singularity: the first such waypoint and its margin."""
+    margin = singular_margin(robot, path.waypoints)
+    bad = np.nonzero(margin < min_margin)[0]
+    if not len(bad):
+        return None
+    k = int(bad[0])
+    return Unreachable(path.kind, f"checkpoint {k}/{len(path.waypoints) - 1}: near a singularity (Jacobian's "
+                                  f"smallest singular value {margin[k]:.4f} m/rad, limit {min_margin:.4f})",
+                       k, path.poses[k])
+
+
+def plan_slide(robot, T_from: np.ndarray, T_to: np.ndarray, q_start, kind: str = "ingestion"):
+    """The straight slide onto an item (:func:`plan_line` from ``T_from`` to ``T_to``, the arm at
+    ``q_start``), refused as :class:`Unreachable` when it passes near a singularity
+    (:func:`singular_refusal`): what an approach checks it leaves plannable."""
+    line = plan_line(robot, T_from, T_to, q_start, kind=kind)
+    if not line.ok:
+        return line
+    return singular_refusal(robot, line) or line
+
+
+def tilted_slide(T_slide: np.ndarray, T_requested: np.ndarray, T_tilted: np.ndarray) -> np.ndarray:
+    """The slide goal ``T_slide`` (4x4, m) turned about its own position by the rotation that took
+    the requested grasp pose to the tilted one an approach ends aligned to: a tool that arrives
+    tilted within the tolerance keeps that tilt along its slide."""
+    out = np.array(T_slide, dtype=np.float64, copy=True)
+    out[:3, :3] = (np.asarray(T_tilted)[:3, :3] @ np.asarray(T_requested)[:3, :3].T) @ out[:3, :3]
+    return out
 
 
 def _plan_staged(robot, q0: np.ndarray, q_pre: np.ndarray, T_pre: np.ndarray, standoff_m: float, checkpoints: int):

@@ -12,7 +12,8 @@ it waits its turn. Now and then a move lands a little off target, as the real ar
 for the twin (:meth:`true_joints`, :meth:`true_tool_pose`).
 
 :func:`serve_arm_pty` puts it behind a pseudo-terminal, with the line's behaviour: each answer
-leaves after the wire time at the baud rate plus the controller's reply latency, in order; some
+leaves after the request's and its own wire time at the baud rate plus the controller's reply
+latency, in order (a pseudo-terminal delivers the request at once; a serial line does not); some
 answers come late, some never, angle reads come back empty now and then, and the line may echo
 what the host sent (all configurable in :class:`SimArmConfig`). The real
 :class:`~services.motion.drivers.MyCobotDriver` and pymycobot itself drive it unchanged.
@@ -22,9 +23,11 @@ Degrees on the wire, radians in the Python API, seconds for time.
 from __future__ import annotations
 
 import collections
+import ctypes
 import logging
 import os
 import select
+import sys
 import threading
 import time
 import tty
@@ -347,18 +350,47 @@ class SimulatedArm:
         self.paused = False
 
 
+#: Longest the serving thread sleeps with nothing due (s): how soon it sees ``close()``.
+IDLE_POLL_S = 0.05
+#: Timer slack of the serving thread (ns): Linux adds up to 50 us (the default slack) to every
+#: timed sleep so that wake-ups can be batched; an answer due at a time should leave then.
+TIMER_SLACK_NS = 1000
+#: prctl(2) option that sets the calling thread's timer slack (linux/prctl.h).
+PR_SET_TIMERSLACK = 29
+
+
+def tighten_timer_slack(slack_ns: int = TIMER_SLACK_NS) -> bool:
+    """Set the calling thread's timer slack (ns) on Linux; False elsewhere or when refused."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 #: In-position tolerances of the twin's IS_IN_POSITION (degrees, millimetres).
 IN_POSITION_DEG = 0.1
 IN_POSITION_MM = 1.0
+
+
+def answer_delay_s(cfg: SimArmConfig, request_bytes: int, answer_bytes: int) -> float:
+    """Seconds from the host's write to the answer's last byte on a line at ``cfg.baud``: the
+    request's and the answer's wire time (8N1) plus the controller's reply latency."""
+    return cfg.reply_latency_s + (request_bytes + answer_bytes) * BITS_PER_BYTE / cfg.baud
 
 
 class ArmPtyServer:
     """A pseudo-terminal whose far end is a :class:`SimulatedArm`. ``port_path`` is the device a
     driver opens (``/dev/pts/N``); ``close()`` hangs it up, as a pulled USB cable would.
 
-    A reader thread hands each frame to the arm as it arrives (the controller samples its state
-    then); a writer thread sends the answers in order, each after its wire time plus latency
-    (late ones later, holding back those behind them), as one serial line does."""
+    One thread serves the line: it hands each frame to the arm as it arrives (the controller
+    samples its state then) and writes the answers in order, each when its wire time plus latency
+    has passed (late ones later, holding back those behind them), as one serial line does. It
+    sleeps in ``select`` until the next byte or the next answer's due time, whichever comes first,
+    so an answer leaves when due without a hand-over to a second thread (a wake-up that no real
+    line has; ``bench/arm_link.py`` measures what remains beyond the modelled wire time and latency)."""
 
     def __init__(self, arm: SimulatedArm, link: str | os.PathLike | None = None):
         self.arm = arm
@@ -376,43 +408,57 @@ class ArmPtyServer:
         self.received = bytearray()  # every byte the driver wrote, for byte-exact tests
         self.rng = np.random.default_rng(arm.seed + 1)
         self.stats = {"answers": 0, "late": 0, "dropped": 0, "echoed": 0}
-        self._out: collections.deque[tuple[float, bytes]] = collections.deque()
-        self._out_ready = threading.Condition()
+        self._out: collections.deque[tuple[float, bytes]] = collections.deque()  # (due, bytes), serving thread only
         self._last_due = 0.0
         self._hold_next_s = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="sim-arm-pty", daemon=True)
-        self._writer = threading.Thread(target=self._write_loop, name="sim-arm-pty-out", daemon=True)
         self._thread.start()
-        self._writer.start()
 
     def _serve(self) -> None:
+        tighten_timer_slack()
         while not self._stop.is_set():
+            wait = IDLE_POLL_S if not self._out else max(0.0, min(IDLE_POLL_S, self._out[0][0] - time.monotonic()))
             try:
-                ready, _, _ = select.select([self._master], [], [], 0.05)
-                if not ready:
-                    continue
-                chunk = os.read(self._master, 4096)
+                ready, _, _ = select.select([self._master], [], [], wait)
+                chunk = os.read(self._master, 4096) if ready else None
             except OSError:
                 break
-            if not chunk:
+            if chunk == b"":
                 break
-            self.received.extend(chunk)
-            for frame in self.parser.feed(chunk):
-                now = time.monotonic()
-                if self.arm.config.echo:
-                    self.stats["echoed"] += 1
-                    self._enqueue(now, frame.encode())
-                reply = self.arm.handle(frame)
-                if reply is not None:
-                    self._answer(now, reply)
+            if chunk:
+                self._take(chunk)
+            if not self._send_due():
+                break
 
-    def _answer(self, now: float, reply: bytes) -> None:
+    def _take(self, chunk: bytes) -> None:
+        self.received.extend(chunk)
+        for frame in self.parser.feed(chunk):
+            now = time.monotonic()
+            if self.arm.config.echo:
+                self.stats["echoed"] += 1
+                self._enqueue(now, frame.encode())
+            reply = self.arm.handle(frame)
+            if reply is not None:
+                self._answer(now, reply, len(frame.encode()))
+
+    def _send_due(self) -> bool:
+        """Write every answer whose time has come; False when the line is gone."""
+        now = time.monotonic()
+        while self._out and self._out[0][0] <= now:
+            _, data = self._out.popleft()
+            try:
+                os.write(self._master, data)
+            except OSError:
+                return False
+        return True
+
+    def _answer(self, now: float, reply: bytes, request_bytes: int) -> None:
         cfg = self.arm.config
         if cfg.drop_reply_probability > 0 and self.rng.random() < cfg.drop_reply_probability:
             self.stats["dropped"] += 1
             return
-        delay = cfg.reply_latency_s + len(reply) * BITS_PER_BYTE / cfg.baud
+        delay = answer_delay_s(cfg, request_bytes, len(reply))
         if self._hold_next_s > 0:
             self.stats["late"] += 1
             delay, self._hold_next_s = self._hold_next_s, 0.0
@@ -423,27 +469,8 @@ class ArmPtyServer:
         self._enqueue(now + delay, reply)
 
     def _enqueue(self, due: float, data: bytes) -> None:
-        with self._out_ready:
-            self._last_due = max(self._last_due, due)  # one line: nothing overtakes a late answer
-            self._out.append((self._last_due, data))
-            self._out_ready.notify()
-
-    def _write_loop(self) -> None:
-        while not self._stop.is_set():
-            with self._out_ready:
-                if not self._out:
-                    self._out_ready.wait(0.05)
-                    continue
-                due, data = self._out[0]
-                wait = due - time.monotonic()
-                if wait > 0:
-                    self._out_ready.wait(wait)
-                    continue
-                self._out.popleft()
-            try:
-                os.write(self._master, data)
-            except OSError:
-                return
+        self._last_due = max(self._last_due, due)  # one line: nothing overtakes a late answer
+        self._out.append((self._last_due, data))
 
     def hold_next_answer(self, delay_s: float) -> None:
         """Send the next answer ``delay_s`` seconds late (for tests of one slow reply)."""
@@ -455,10 +482,7 @@ class ArmPtyServer:
 
     def close(self) -> None:
         self._stop.set()
-        with self._out_ready:
-            self._out_ready.notify_all()
         self._thread.join(timeout=1.0)
-        self._writer.join(timeout=1.0)
         if self.link and os.path.islink(self.link) and os.readlink(self.link) == self.port_path:
             os.unlink(self.link)
         for fd in (self._master, self._slave):

@@ -2,7 +2,8 @@
 
 This module owns the order of the steps and the proofs that let the next one start. Pure: no bus,
 no clock, no I/O. A step completes with a task-based score (2 Complete, 1 Partial, 0
-Unsatisfactory); 1 or 2 yields a :class:`StepReceipt`, a 0 closes the chain. The chain authorises
+Unsatisfactory, or -1 not performed for a step the cell may lack the means for); 1 or 2 (or -1)
+yields a :class:`StepReceipt`, a 0 closes the chain. The chain authorises
 a step only with the receipt of the step before it, issued by this very chain for this target and
 approach plan and not used before, and turns a :class:`~schemas.PlanResult` into a
 :class:`ValidatedPlan` only when it is ``ok``, has waypoints and answers the plan request this
@@ -70,6 +71,14 @@ STEP_PLAN_KIND: dict[Step, str] = {
 #: Steps that succeed only by executing a validated plan (re-centre and cut may need no motion).
 MOTION_STEPS = frozenset({Step.APPROACH, Step.INGESTION, Step.DETACH, Step.DISCARD})
 
+
+#: A step scored this was not performed: the cell lacks the means (re-centre with no in-palm
+#: camera). It neither passes nor fails its sub-tasks; the next step goes on from where the step
+#: before it left the tool. The scores use the same value for the sub-tasks it leaves unscored.
+NOT_PERFORMED = -1
+
+#: Steps a cell may not perform at all; every other step must be performed to go on.
+OPTIONAL_STEPS = frozenset({Step.RECENTRE})
 
 #: Steps whose failure a new attempt on the same target may mend (SPEC: ingestion, grab, detach):
 #: the item is still there to be tried again. A failed approach or discard is not retried.
@@ -230,7 +239,7 @@ class TargetChain:
                 f"{step.value} refused: needs {before.value} Complete or Partial, got a {receipt.step.value} receipt")
         if receipt is not self._last_receipt:
             raise SequenceViolation(f"{step.value} refused: receipt was not issued by this attempt or is stale")
-        if receipt.score not in (1, 2):
+        if receipt.score not in (1, 2) and not (receipt.score == NOT_PERFORMED and before in OPTIONAL_STEPS):
             raise SequenceViolation(f"{step.value} refused: {before.value} scored {receipt.score}")
 
     def _require_in_progress(self, step: Step) -> None:
@@ -241,12 +250,14 @@ class TargetChain:
 
     def complete(self, step: Step, score: int, plan_id: str = "") -> StepReceipt | None:
         """Record the outcome of the step in progress. A score of 1 or 2 returns the receipt the
-        next step needs; 0 closes the attempt and returns None. A motion step (approach,
+        next step needs; 0 closes the attempt and returns None; ``NOT_PERFORMED`` (an optional
+        step only) returns a receipt that lets the next step go on. A motion step (approach,
         ingestion, detach, discard) succeeds only with ``plan_id`` = the plan it executed; the
         approach's is the plan every later step continues."""
         self._require_in_progress(step)
-        if score not in (0, 1, 2):
-            raise ValueError(f"score must be 0, 1 or 2, got {score!r}")
+        if score not in (0, 1, 2) and not (score == NOT_PERFORMED and step in OPTIONAL_STEPS):
+            allowed = "0, 1 or 2" + (f" or {NOT_PERFORMED} (not performed)" if step in OPTIONAL_STEPS else "")
+            raise ValueError(f"{step.value}: score must be {allowed}, got {score!r}")
         if score and step in MOTION_STEPS and (not self._step_executed or plan_id != self._step_executed):
             raise SequenceViolation(
                 f"{step.value} can only succeed with the plan it executed ({self._step_executed or 'none executed'})")

@@ -7,9 +7,12 @@ Geometry (metres, base frame). The cut pose C puts the cutter frame (the arm des
 point P with x down the flower's growth axis and z horizontal, pointing away from the arm's base
 (the jaws reach past the stem from the arm's side). The pre-cut pose is C moved back along its z
 by :data:`PRECUT_STANDOFF_M`, so the jaws come down beside the stem, clear of it, and the
-ingestion slides them onto it. Each is planned for the tube's (planning) tool frame through
-:func:`services.common.tool_frames.tool_goal_for`. Pure helpers first, then the step functions
-the flower table uses through :func:`or_cutter` (other flower crops keep their steps).
+ingestion slides them onto it. Both are poses of the cutter frame: every plan request names the
+frame (``PlanRequest.tool_frame``) and the motion service, which loaded the arm's description,
+turns them into its planning tool's goals; this service reads no description. Each approach
+request carries the slide's goal too (``T_base_slide``), so a side of the stem whose slide cannot
+be planned is refused before the arm moves. Pure helpers first, then the step functions the
+flower table uses through :func:`or_cutter` (other flower crops keep their steps).
 """
 
 from __future__ import annotations
@@ -17,13 +20,11 @@ from __future__ import annotations
 import dataclasses
 import collections
 import logging
-from pathlib import Path
 
 import numpy as np
 
 from scipy.spatial.transform import Rotation
 
-from services.common.tool_frames import tool_frame_in_tool, tool_goal_for
 from services.orchestrator.calls import PLANNING_FAILED
 from services.orchestrator.sequence import Step, cut_command, tilted_like
 from services.orchestrator.steps import AttemptContext, StepKit, StepOutcome, gripper_step
@@ -33,6 +34,8 @@ log = logging.getLogger("harvest.orchestrator")
 #: The pre-cut point stands this far (m) back from the stem along the jaws' advance: the
 #: jaws' opening (about 18 mm deep, docs/gripper-protocol.md) plus margin for the pose's error.
 PRECUT_STANDOFF_M = 0.04
+#: The arm description's frame the cut and pre-cut poses are for (its ``tools:``).
+CUTTER_FRAME = "cutter"
 #: The board counts the jaws closed at 980 permille (services.gripper.protocol.JAW_CLOSED_PERMILLE).
 JAWS_CLOSED = 0.98
 
@@ -75,11 +78,6 @@ def precut_pose(T_cut: np.ndarray, standoff_m: float = PRECUT_STANDOFF_M) -> np.
     return T
 
 
-def cutter_in_tool(description: Path) -> np.ndarray:
-    """The cutter frame in the planning tool's frame (4x4, m), from the arm's description."""
-    return tool_frame_in_tool(Path(description), "cutter")
-
-
 #: The sides the jaws may come at a stem from, tried in this order: turns (deg) about the stem of
 #: the side facing away from the arm's base (a stem can be cut from any side; the arm reaches
 #: some sides only, and the slide onto the stem plans from some only).
@@ -93,9 +91,9 @@ def turned_about_axis(T: np.ndarray, axis: np.ndarray, angle_rad: float) -> np.n
     return out
 
 
-def cutter_goals(target, T_tool_cutter: np.ndarray, side_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray] | str:
-    """(pre-cut, cut) goals of the planning tool (4x4, m) for a flower target with the jaws coming
-    from side ``side_deg`` (deg, :data:`SIDES_DEG`), or why there are none."""
+def cutter_goals(target, side_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray] | str:
+    """(pre-cut, cut) poses of the cutter frame (4x4, m, base frame) for a flower target with the
+    jaws coming from side ``side_deg`` (deg, :data:`SIDES_DEG`), or why there are none."""
     p = plucking_point_base(target)
     if p is None:
         return "target has no base-frame pose for its plucking point"
@@ -104,18 +102,19 @@ def cutter_goals(target, T_tool_cutter: np.ndarray, side_deg: float = 0.0) -> tu
     if T_cut is None:
         return "plucking point straight above the arm's base: no side to cut from"
     T_cut = turned_about_axis(T_cut, axis, np.radians(side_deg))
-    return tool_goal_for(precut_pose(T_cut), T_tool_cutter), tool_goal_for(T_cut, T_tool_cutter)
+    return precut_pose(T_cut), T_cut
 
 
 # -- steps ------------------------------------------------------------------------------------------
 class FixedRollCalls:
-    """The guarded calls with every plan asked for with ``fixed_roll``: the tube is axisymmetric,
-    the cutter beside it is not, so the roll the planner would leave free decides where the jaws
-    go. ``goals``: further goals to ask for, in order, when the motion service finds no plan to
-    the first (the jaws may come at a stem from any side); ``chosen`` is the index that planned.
-    Everything else is the wrapped calls'."""
+    """The guarded calls with every plan asked for the cutter frame (:data:`CUTTER_FRAME`) and
+    with ``fixed_roll``: the tube is axisymmetric, the cutter beside it is not, so the roll the
+    planner would leave free decides where the jaws go. ``goals``: (goal, slide goal) pairs to ask
+    for in order, the next when the motion service finds no plan to one (the jaws may come at a
+    stem from any side, and the approach to a side is refused when the slide onto the stem from it
+    would not plan); ``chosen`` is the index that planned. Everything else is the wrapped calls'."""
 
-    def __init__(self, calls, goals: list[np.ndarray] | None = None):
+    def __init__(self, calls, goals: list[tuple[np.ndarray, np.ndarray]] | None = None):
         self._calls = calls
         self.goals = list(goals or [])
         self.chosen = 0
@@ -125,8 +124,9 @@ class FixedRollCalls:
 
     def plan(self, run, chain, step: Step, req):
         plan, why = None, "no goal"
-        for i, goal in enumerate(self.goals or [req.T_base_goal]):
-            update = {"fixed_roll": True} if not self.goals else {"fixed_roll": True, "T_base_goal": goal}
+        held = {"fixed_roll": True, "tool_frame": CUTTER_FRAME}
+        for i, (goal, slide) in enumerate(self.goals or [(req.T_base_goal, None)]):
+            update = held if not self.goals else {**held, "T_base_goal": goal, "T_base_slide": slide}
             plan, why = self._calls.plan(run, chain, step, chain.request_plan(step, req.model_copy(update=update)))
             if plan is not None or why.startswith(PLANNING_FAILED):
                 self.chosen = i
@@ -141,8 +141,8 @@ class FixedRollCalls:
         return self._calls.execute(run, chain, plan)
 
 
-def fixed_roll(kit: StepKit, goals: list[np.ndarray] | None = None) -> StepKit:
-    """``kit`` whose plans hold the tool's roll (:class:`FixedRollCalls`)."""
+def fixed_roll(kit: StepKit, goals: list[tuple[np.ndarray, np.ndarray]] | None = None) -> StepKit:
+    """``kit`` whose plans are for the cutter frame and hold the tool's roll (:class:`FixedRollCalls`)."""
     return dataclasses.replace(kit, calls=FixedRollCalls(kit.calls, goals))
 
 
@@ -152,22 +152,19 @@ def ingestion(kit: StepKit, ctx: AttemptContext, default) -> StepOutcome:
 
 
 def approach(kit: StepKit, ctx: AttemptContext, default) -> StepOutcome:
-    """The table's approach, to the pre-cut pose instead of onto the head; the ingestion that
-    follows slides the jaws onto the stem (``ctx.goal``: the cut pose, tilted as the approach was)."""
-    try:
-        T_tool_cutter = cutter_in_tool(Path(kit.settings.robot_description))
-    except (OSError, ValueError, KeyError) as exc:
-        ctx.chain.begin(Step.APPROACH, ctx.receipt)
-        return StepOutcome(0, f"no cutter tool frame: {exc}", end=("failed", f"approach: no cutter tool frame: {exc}"))
+    """The table's approach, to the pre-cut pose instead of onto the head, from the first side of
+    the stem the motion service plans both the approach and the slide onto the stem from; the
+    ingestion that follows slides the jaws onto the stem (``ctx.goal``: the cut pose, tilted as
+    the approach was)."""
     first = _sides_tried(ctx)
     sides = [SIDES_DEG[(first + k) % len(SIDES_DEG)] for k in range(len(SIDES_DEG))]
-    candidates = [cutter_goals(ctx.target, T_tool_cutter, side) for side in sides]
+    candidates = [cutter_goals(ctx.target, side) for side in sides]
     if isinstance(candidates[0], str):
         ctx.chain.begin(Step.APPROACH, ctx.receipt)
         return StepOutcome(0, candidates[0], end=("skipped", f"unreachable: {candidates[0]}"))
     original = ctx.target
     ctx.target = original.model_copy(update={"T_base_approach": candidates[0][0]})
-    kit_held = fixed_roll(kit, [pre for pre, _ in candidates])
+    kit_held = fixed_roll(kit, candidates)
     try:
         out = default(kit_held, ctx)
     finally:

@@ -22,12 +22,13 @@ from services.orchestrator.scoring import wilson_interval
 #: the same thresholds as constants; a test checks they agree).
 GRADED_LEGEND = (
     "Flower sub-tasks judged from the twin's truth: detection within 60 mm of a true apex; pose: the plucking point "
-    "within 10 mm (C) / 20 mm (P) of the true cut point; approach: the pre-cut pose puts the jaws 40 mm beside the "
+    "above the flower's true calyx base (too shallow, the research's underestimate) is U, else within 10 mm (C) / "
+    "20 mm (P) of the true cut point (the upper-85 % line at the true diameter); approach: the pre-cut pose puts the jaws 40 mm beside the "
     "true stem (within 9 mm) at a depth in the cut band (C) or below it (P); ingestion: the stem lay in the jaws "
-    "when they closed; cut: severed between the calyx base (Table 6.1's regression line at the true diameter) and "
-    "the band's end (the research's upper-85 % offset + 10 mm) below it (C), deeper, a long stem (P), above the "
-    "calyx base (head damaged) or a miss (U); dispose: the jaws opened over the punnet; release: the flower left "
-    "the jaws. Not modelled: the research's per-flower calyx scatter.")
+    "when they closed; cut: severed between the calyx base (Table 6.1's regression line at the true diameter, plus "
+    "the flower's own calyx offset where the twin profile scatters it) and the band's end (the research's "
+    "upper-85 % offset + 10 mm) below it (C), deeper, a long stem (P), above the calyx base (head damaged) or a "
+    "miss (U); dispose: the jaws opened over the punnet; release: the flower left the jaws.")
 
 #: The plucking-point test split per species: (flowers tested, not underestimated).
 PLUCKING_TEST: dict[str, tuple[int, int]] = {"pansy": (20, 19), "snapdragon": (20, 19), "marigold": (20, 18)}

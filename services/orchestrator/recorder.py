@@ -17,6 +17,7 @@ from typing import Any, Mapping
 from schemas import RunEvent
 from services.orchestrator.models import Attempt, AttemptRecord, Grader, Run
 from services.orchestrator.records import RunStore
+from services.orchestrator.scoring import NOT_PERFORMED
 from services.orchestrator.sequence import Step, subtasks_for
 
 log = logging.getLogger("harvest.orchestrator")
@@ -24,7 +25,7 @@ log = logging.getLogger("harvest.orchestrator")
 #: Characters of a step's detail kept in the record and the event (a reason, not a log).
 MAX_DETAIL_CHARS = 4000
 #: The record's word for each task-based score.
-OUTCOME_OF_SCORE = {2: "complete", 1: "partial", 0: "failed"}
+OUTCOME_OF_SCORE = {2: "complete", 1: "partial", 0: "failed", NOT_PERFORMED: "not_performed"}
 
 
 class Recorder:
@@ -52,8 +53,10 @@ class Recorder:
         detail = detail[:MAX_DETAIL_CHARS]
         self.store.append_step(run.run_id, target_id, step, outcome, score, started, duration_s, detail, data or {})
         if self._events is not None:
+            # A step not performed has no task-based score on the wire (its outcome says so).
             self._events.put(RunEvent(header=self._events.header(), run_id=run.run_id, target_id=target_id, step=step,
-                                      outcome=outcome, score=score, detail=detail, data={"duration_s": duration_s}))
+                                      outcome=outcome, score=None if score == NOT_PERFORMED else score, detail=detail,
+                                      data={"duration_s": duration_s}))
 
     def set_step(self, run: Run, step: str) -> None:
         run.current_step = step

@@ -121,9 +121,6 @@ class OrchestratorSettings(ServiceSettings):
     required_services: list[str] = Field(default_factory=lambda: ["vision", "pose", "motion", "gripper"])
     #: Where the crop profiles are (None: the shipped ``deploy/crops``).
     crops_dir: Path | None = None
-    #: The arm's description (the motion service's): a flower cutter's tool frame comes from its
-    #: ``tools.cutter`` (services.orchestrator.cutter_steps).
-    robot_description: Path = Path("deploy/robots/mycobot_pro_320.yaml")
     #: The crops this orchestrator harvests, by profile name (empty: every profile in ``crops_dir``).
     crop_names: list[str] = Field(default_factory=list)
     timeouts: StepTimeouts = Field(default_factory=StepTimeouts)

@@ -91,7 +91,7 @@ def recentre(kit: StepKit, ctx: AttemptContext) -> StepOutcome:
         # Complete). The chain still lets ingestion follow, from where the approach put the tube.
         rec.score(run, att, "recentre_detection", NOT_PERFORMED, "no palm camera")
         rec.score(run, att, "recentre", NOT_PERFORMED, "no palm camera: no correction")
-        return StepOutcome(2, "no palm camera: not performed", {"T_base_goal": ctx.goal})
+        return StepOutcome(NOT_PERFORMED, "no palm camera: not performed", {"T_base_goal": ctx.goal})
     decision = _palm_decision(kit, ctx, palm)
     if decision.goal is not None and ctx.deviation_rad > 0.0:
         # A correction moves the tube; it keeps the tool axis the tilted approach arrived with.
@@ -122,6 +122,10 @@ def _palm_decision(kit: StepKit, ctx: AttemptContext, palm: str) -> decisions.Re
     try:
         frame = kit.calls.call(run, keys.detect_query(palm), FrameRequest(camera_id=palm), DetectionSet,
                                kit.settings.timeouts.targets_s)
+        # Vision's own time in it (the capture and the detection), kept with the step's record
+        # like a plan's planning time: the peer's work, not the sequence's overhead.
+        run.trace["perception_s"] = run.trace.get("perception_s", 0.0) + (
+            frame.timings_ms.get("grab", 0.0) + frame.timings_ms.get("total", 0.0)) / 1000.0
         extent = target.extent_m  # fitted semi-axes: the smallest is the berry's radius
         return decisions.decide_image_recentre(ctx.goal, frame, target.crop, ctx.item_length_m, run.profile,
                                                item_width_m=2 * min(extent) if extent else None)

@@ -136,6 +136,10 @@ class CropProfile(_Strict):
     fit: FitSettings = Field(default_factory=FitSettings)
     direction: DirectionEvidence = Field(default_factory=DirectionEvidence)
     axis_confidence: AxisConfidence = Field(default_factory=AxisConfidence)
+    #: Solidity gate: a cloud whose PCA flatness sqrt(l3/l2) is below this is refused as flat
+    #: (``flat_cloud``), not the surface of a solid item; None: no gate (flowers are flat). Derive
+    #: it, do not tune it: :func:`services.pose.solidity.expected_min_flatness`.
+    min_flatness: float | None = Field(None, gt=0.0, lt=1.0)
     harvest: HarvestSequence = Field(default_factory=HarvestSequence)
 
     @model_validator(mode="after")
@@ -145,6 +149,9 @@ class CropProfile(_Strict):
         check_harvest_for_kind(self.kind, self.harvest)
         if self.ellipsoid and (self.kind != "berry" or self.growth_axis != "major"):
             raise ValueError("the spheroid fit is for berries whose growth axis is the major one")
+        if self.min_flatness is not None and self.growth_axis == "normal":
+            raise ValueError("min_flatness refuses flat clouds: a crop whose growth axis is its cloud's normal "
+                             "(a flat flower) cannot have one")
         return self
 
     @property

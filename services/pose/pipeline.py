@@ -13,11 +13,13 @@ from schemas.vision import Detection
 from services.pose.cloud import extract_cloud
 from services.pose.crops import CropProfile
 from services.pose.estimate import estimate_pose
+from services.pose.solidity import FLAT_CLOUD, check_solid
 
 
 @dataclass
 class DetectionOutcome:
-    """The pose of one detection, or why there is none (``ok`` False, ``reason``); ``points`` is
+    """The pose of one detection, or why there is none (``ok`` False, ``reason``; ``rejection``
+    names the refusal the service counts apart, e.g. ``flat_cloud``, else empty); ``points`` is
     the filtered cloud (metres, camera frame) and ``counts`` what each filter step kept."""
 
     ok: bool
@@ -25,6 +27,7 @@ class DetectionOutcome:
     pose: TargetPose | None = None
     points: np.ndarray | None = None
     counts: dict[str, int] = field(default_factory=dict)
+    rejection: str = ""
 
 
 def mask_on_depth_window(det: Detection) -> tuple[np.ndarray, np.ndarray, tuple[int, int]] | None:
@@ -55,7 +58,8 @@ def estimate_detection(
     T_base_camera: np.ndarray | None = None,
     target_id: str | None = None,
 ) -> DetectionOutcome:
-    """Mask + depth of one detection -> filtered cloud -> :func:`estimate_pose`."""
+    """Mask + depth of one detection -> filtered cloud -> solidity gate (the crop's
+    ``min_flatness``) -> :func:`estimate_pose`."""
     try:
         windows = mask_on_depth_window(det)
     except ValueError as exc:
@@ -68,6 +72,9 @@ def estimate_detection(
     cloud = extract_cloud(depth, mask, intrinsics, crop.cloud, origin=origin)
     if not cloud.ok:
         return DetectionOutcome(False, cloud.reason, points=cloud.points, counts=cloud.counts)
+    flat = check_solid(cloud.points, crop.min_flatness)
+    if flat is not None:
+        return DetectionOutcome(False, flat.reason, points=cloud.points, counts=cloud.counts, rejection=FLAT_CLOUD)
     pose = estimate_pose(cloud.points, crop, mask=mask, intrinsics=intrinsics, depth=depth, origin=origin,
                          T_base_camera=T_base_camera, target_id=target_id or det.detection_id,
                          detection_id=det.detection_id)

@@ -2,8 +2,9 @@
 
 :func:`estimate_targets` estimates every detection's pose with its crop's profile and says why
 each one it drops was dropped (``unknown_class``, ``bad_detection``: a payload that validates but
-cannot be used, ``no_pose``); :class:`TargetCache` keeps each camera's last target sets by frame
-id for "targets for frame N" queries; :class:`CloudThrottle` says when a camera's debug clouds are
+cannot be used, ``flat_cloud``: refused by the crop's solidity gate, ``no_pose``);
+:class:`TargetCache` keeps each camera's last target sets by frame id for "targets for frame N"
+queries; :class:`CloudThrottle` says when a camera's debug clouds are
 due. Times are monotonic seconds.
 """
 
@@ -53,7 +54,7 @@ def estimate_targets(ds: DetectionSet, crops: dict[str, CropProfile], T_base_cam
             log.warning("detection %s of %s unusable: %s", det.detection_id, ds.header.frame_id, exc)
             continue
         if not outcome.ok:
-            out.skipped["no_pose"] += 1
+            out.skipped[outcome.rejection or "no_pose"] += 1
             log.debug("detection %s: %s", det.detection_id, outcome.reason)
             continue
         out.targets.append(outcome.pose)

@@ -29,7 +29,10 @@ The plant and gripper model (:class:`TrialFaults`), drawn per trial: each berry'
 inflation the board starts fails with probability ``inflation_fault_rate`` (the compressor does
 not start: the twin injects the board's ``pump`` fault until that inflation ends, so the true
 pressure never rises); each grab is lost with probability ``grip_loss_rate`` once the arm has moved
-:data:`GRIP_LOSS_TRAVEL_M` from where it grabbed (the berry stays on its stem).
+:data:`GRIP_LOSS_TRAVEL_M` from where it grabbed (the berry stays on its stem); each flower's
+calyx lies ``calyx_residual_sd_<species>_m`` (Gaussian, 1 sigma) off the research's regression
+line of calyx height on diameter (Table 6.1), so the research's upper line that the pose stage
+cuts at is sometimes too shallow, as it was for 4 of its 60 test flowers.
 """
 
 from __future__ import annotations
@@ -58,7 +61,16 @@ PARAMETERS: dict[str, str] = {
     "berry_size_sigma": "fraction",
     "inflation_fault_rate": "per inflation",
     "grip_loss_rate": "per grab",
+    "calyx_residual_sd_marigold_m": "m",
+    "calyx_residual_sd_snapdragon_m": "m",
+    "calyx_residual_sd_pansy_m": "m",
 }
+
+#: The species whose calyx height scatters about the research's regression line, each with its
+#: parameter (the true calyx height minus Table 6.1's line at the flower's diameter, 1 sigma).
+CALYX_RESIDUAL_PARAMETERS = {"marigold": "calyx_residual_sd_marigold_m",
+                             "snapdragon": "calyx_residual_sd_snapdragon_m",
+                             "pansy": "calyx_residual_sd_pansy_m"}
 
 #: The parameters that are probabilities (refused above 1).
 RATES = ("arm_sporadic_rate", "inflation_fault_rate", "grip_loss_rate")
@@ -67,6 +79,25 @@ RATES = ("arm_sporadic_rate", "inflation_fault_rate", "grip_loss_rate")
 #: the thesis saw grips lost "during arm movements" (ch. 8), and the first movement after a grab
 #: is the pull, while the magnet still holds the berry (so the berry stays on its stem).
 GRIP_LOSS_TRAVEL_M = 0.001
+
+
+#: The physical effects the twin does not model, by the sub-task each would fail, with why (no
+#: published figure for this bench; services/twin/README.md has the full list). A benchmark on a
+#: profile other than ``ideal`` names these beside any sub-task it still finds at 100 %.
+NOT_MODELLED: dict[str, str] = {
+    "approach": "pose-dependent joint-level arm error (joint zero offsets, link lengths, backlash, the "
+                "'motor resolution' of thesis ch. 8): Elephant publishes the +-0.5 mm repeatability only",
+    "ingestion": "a compliant pedicel (the berry pushed aside by the tube's lip) and leaves caught by the tube: "
+                 "no stiffness is published for the thesis's replica or a real pedicel",
+    "detach": "the fruit's detachment force against the grip's hold force: neither is published",
+    "dispose": "the berry bouncing out of the punnet: no figure",
+    "release": "a berry sticking to the tube's wet lining: no figure",
+    "detection": "detection misses on real foliage and light: the twin renders what the detector was trained on",
+    "recentre_detection": "palm-view misses on real fruit: the palm detector is trained and tested on the twin's own "
+                          "renders",
+    "recentre": "the berry swinging off the tube axis as the tube closes in (a compliant pedicel, see ingestion)",
+    "pose": "a subsurface-scattering depth bias on drupelets: the published biases are for time-of-flight cameras",
+}
 
 
 class ProfileError(ValueError):
@@ -249,6 +280,16 @@ class TrialFaults:
     def berry_scale(self, berry_id: str) -> float:
         """The size factor of ``berry_id`` in this trial (the same on every call)."""
         return draw_berry_scale(self.profile, self._rng("berry-size", zlib.crc32(berry_id.encode())))
+
+    def calyx_offset_m(self, flower_id: str, species: str) -> float:
+        """How far (m) the calyx of ``flower_id`` lies below the research's regression line at its
+        diameter in this trial (negative: above it; the same on every call); 0 for a species the
+        profile gives no spread for."""
+        name = CALYX_RESIDUAL_PARAMETERS.get(species)
+        if name is None:
+            return 0.0
+        rng = self._rng("calyx", zlib.crc32(flower_id.encode()))
+        return float(rng.normal(0.0, self.profile.value(name)))
 
     def inflation_fails(self) -> bool:
         """Whether the inflation starting now fails (the compressor does not start)."""

@@ -54,6 +54,8 @@ class FlowerCut:
     severed_radial_m: float | None = None
     severed_t_s: float | None = None
     near_misses_m: list[float] = field(default_factory=list)
+    #: Its calyx base's offset (m) from the research's regression line (the twin's drawn scatter).
+    calyx_offset_m: float = 0.0
 
 
 def stem_relation(T_base_jaws: np.ndarray, flower: FlowerSpec) -> tuple[float, float]:
@@ -96,7 +98,9 @@ class FlowerCutting:
     def _track(self, world) -> None:
         for f in world.scene.flowers:
             if f.id not in self.flowers:
-                self.flowers[f.id] = FlowerCut(f)
+                faults = getattr(world, "faults", None)
+                offset = 0.0 if faults is None else faults.calyx_offset_m(f.id, f.species)
+                self.flowers[f.id] = FlowerCut(f, calyx_offset_m=offset)
 
     def step(self, world, board, T_base_tool: np.ndarray, t_s: float) -> list[str]:
         """Advance from the board's truth and the tool's true pose; returns what happened (log lines)."""
@@ -172,7 +176,7 @@ class FlowerCutting:
             base = msg.model_dump() if msg is not None else {
                 "id": s.id, "species": s.species, "T_base_target": s.T_base_target(), "apex": np.asarray(s.apex, float),
                 "cut_point": s.cut_point, "diameter_m": s.diameter_m, "cut_depth_m": float(s.cut_depth_m)}
-            base.update(state=cut.state, severed_depth_m=cut.severed_depth_m, severed_radial_m=cut.severed_radial_m,
+            base.update(state=cut.state, calyx_offset_m=cut.calyx_offset_m, severed_depth_m=cut.severed_depth_m, severed_radial_m=cut.severed_radial_m,
                         severed_t_s=cut.severed_t_s, near_misses_m=list(cut.near_misses_m))
             flowers.append(FlowerTruth.model_validate(base))
         flowers += list(by_id.values())

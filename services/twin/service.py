@@ -91,6 +91,10 @@ class TwinService:
 
     # -- handlers ----------------------------------------------------------------------------------
     def on_frame(self, req: FrameRequest) -> CameraFrame | ErrorReply:
+        # A camera shows the world as it is when the frame is taken: step the physics to now
+        # first, so a berry the tube has just pulled off is not drawn on its stem because the
+        # physics loop (200 Hz, later on a loaded machine) has not run since.
+        self.step()
         _, T_tool = self.devices.tool(self.world)
         with self._lock:
             job = render_job(self.world, req, T_tool)
@@ -101,9 +105,12 @@ class TwinService:
 
     def on_truth(self, req: TruthRequest) -> TwinTruth:
         readings = self.devices.readings(self.world)
+        read_ns = time.time_ns()  # the stamp says when the devices were read, not when the message was built
         with self._lock:
             truth = self.world.truth(next(self._seq), **readings, ports=self.ports, include_scene=req.include_scene)
-            return truth if self.flower_cutting is None else self.flower_cutting.annotate(truth)
+            truth = truth if self.flower_cutting is None else self.flower_cutting.annotate(truth)
+        truth.header.stamp_ns = read_ns
+        return truth
 
     def on_scene(self, req: SceneControl) -> SceneReply:
         cutter = None if self.flower_cutting is None else self.flower_cutting.T_tool_cutter

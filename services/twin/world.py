@@ -157,10 +157,12 @@ class TwinWorld:
         return arm_prims(segments, (flange, mouth, self.model.inlet_radius_m + TUBE_WALL_M))
 
     def step(self, T_base_tool: np.ndarray, pressure_kpa: float, now_s: float) -> list[Event]:
-        """Advance the outcome physics to ``now_s`` (any monotonic clock, seconds)."""
+        """Advance the outcome physics to ``now_s`` (any monotonic clock, seconds). Steps come from
+        the physics loop and from each camera frame, so a clock read a moment before another
+        thread's step is taken as that step's time: the world's time never goes back."""
         if self.t0_s is None:
             self.t0_s = now_s
-        t = now_s - self.t0_s
+        t = max(now_s - self.t0_s, self.last_t_s)
         self.last_t_s = t
         self.berries, events = physics.step_world(self.berries, self.scene, T_base_tool, pressure_kpa, t, self.model)
         if self.faults is not None:
@@ -270,7 +272,10 @@ class TwinWorld:
                 tube_rests=[TubeRest(t_s=t, radial_m=r, axial_m=a, angle_rad=g) for t, r, a, g in b.tube_rests]))
         flowers = [FlowerTruth(id=f.id, species=f.species, T_base_target=f.T_base_target(),
                                apex=np.asarray(f.apex, float), cut_point=f.cut_point, diameter_m=f.diameter_m,
-                               cut_depth_m=float(f.cut_depth_m)) for f in self.scene.flowers]
+                               cut_depth_m=float(f.cut_depth_m),
+                               calyx_offset_m=0.0 if self.faults is None
+                               else self.faults.calyx_offset_m(f.id, f.species))
+                   for f in self.scene.flowers]
         cameras = []
         for cam in self.scene.cameras:
             try:

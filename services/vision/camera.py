@@ -212,6 +212,13 @@ class RealSenseCamera:
             cfg.enable_stream(rs.stream.color, -1, 0, 0, rs.format.rgb8, 0)
             cfg.enable_stream(rs.stream.depth, -1, 0, 0, rs.format.z16, 0)
             return cfg
+        # No device attached: say so at once (the pipeline would look for one for ~15 s first).
+        serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+        if not serials:
+            raise CameraError(f"RealSense {settings.id}: no RealSense device is connected")
+        if settings.device and settings.device not in serials:
+            raise CameraError(f"RealSense {settings.id}: device {settings.device} is not connected "
+                              f"(connected: {', '.join(serials)})")
         if settings.device:
             cfg.enable_device(settings.device)
         cfg.enable_stream(rs.stream.color, settings.width, settings.height, rs.format.rgb8, settings.fps)

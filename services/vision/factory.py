@@ -4,7 +4,7 @@ built, so importing this module loads no inference runtime."""
 
 from __future__ import annotations
 
-from services.vision.pipeline import Segmenter
+from services.vision.pipeline import CameraDetector, Segmenter
 from services.vision.settings import VisionSettings
 
 
@@ -30,3 +30,17 @@ def build_segmenter(settings: VisionSettings, detector) -> Segmenter | None:
         return SamSegmenter(s.sam_encoder, s.sam_decoder, threads=settings.detector.threads,
                             providers=settings.detector.providers)
     return ClassicalSegmenter(depth_band_m=s.depth_band_m)
+
+
+def build_camera_detectors(settings: VisionSettings) -> dict[str, CameraDetector]:
+    """The detectors of the cameras with a model of their own (``settings.camera_models``), each
+    file loaded once, with the shared detector settings."""
+    by_file: dict = {}
+    out = {}
+    for cid, path in settings.camera_models.items():
+        if path not in by_file:
+            s = settings.model_copy(update={"detector": settings.detector.model_copy(update={"model": path})})
+            det = build_detector(s)
+            by_file[path] = CameraDetector(det, build_segmenter(s, det), det.info.name, det.info.names)
+        out[cid] = by_file[path]
+    return out

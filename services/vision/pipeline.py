@@ -28,6 +28,18 @@ class Segmenter(Protocol):
 
 
 @dataclass(frozen=True)
+class CameraDetector:
+    """What one camera's frames go through: its ``detector``, the ``segmenter`` that replaces the
+    detector's masks (None: its own seg head's, or none), and the model's file name and class
+    names (id -> name) that go out with each DetectionSet."""
+
+    detector: Detector
+    segmenter: Segmenter | None
+    model_name: str
+    class_names: dict[int, str]
+
+
+@dataclass(frozen=True)
 class StepOptions:
     """How detections are packed: mask and depth-window encodings, and the pixel margin of the depth
     window around each box (so the pose stage can erode and still see the edge)."""

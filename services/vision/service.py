@@ -4,7 +4,9 @@ For each streaming camera a loop grabs a frame, runs :func:`detect_frame` and pu
 DetectionSet on ``detections(cam)``; it keeps the latest frame for ``frame_latest(cam)`` queries
 and publishes frames, throttled, on ``rgbd(cam)``. Every camera (the in-palm one included, which
 is only read on demand) answers ``detect_query(cam)``: grab now, at the requested pose, detect,
-publish and reply. Cameras and the detector come in from outside, so tests run this on the fake bus.
+publish and reply. Each camera's frames go through its own detector where the settings give it one
+(``camera_models``: the in-palm camera's close-up model), else the service's. Cameras and
+detectors come in from outside, so tests run this on the fake bus.
 Wiring only: detection is :func:`services.vision.pipeline.detect_frame`, failures are counted in
 :mod:`services.vision.failures`, debug frames throttled and sent by :mod:`services.vision.debug_frames`,
 the detector and segmenter built by :mod:`services.vision.factory`.
@@ -24,9 +26,9 @@ from schemas.vision import DetectionSet
 from services.vision.camera import Camera, CameraError, open_camera
 from services.vision.debug_frames import DebugFrames, reencode
 from services.vision.detector import BadFrameError
-from services.vision.factory import build_detector, build_segmenter
+from services.vision.factory import build_camera_detectors, build_detector, build_segmenter
 from services.vision.failures import LOG_EVERY_FAILURES, CameraFailures
-from services.vision.pipeline import Detector, Segmenter, StepOptions, detect_frame
+from services.vision.pipeline import CameraDetector, Detector, Segmenter, StepOptions, detect_frame
 from services.vision.schedule import run_paced
 from services.vision.settings import VisionSettings
 
@@ -34,18 +36,23 @@ log = logging.getLogger(__name__)
 
 SERVICE = "vision"
 
-__all__ = ["LOG_EVERY_FAILURES", "SERVICE", "VisionService", "build_detector", "build_segmenter", "run"]
+__all__ = ["LOG_EVERY_FAILURES", "SERVICE", "VisionService", "build_camera_detectors", "build_detector",
+           "build_segmenter", "run"]
 
 
 class VisionService:
-    """Wires cameras and the detector to the bus. ``cameras`` maps camera id -> driver."""
+    """Wires cameras and detectors to the bus. ``cameras`` maps camera id -> driver;
+    ``camera_detectors`` camera id -> the detector that camera uses instead of ``detector``."""
 
     def __init__(self, bus, settings: VisionSettings, detector: Detector, segmenter: Segmenter | None,
-                 cameras: dict[str, Camera], model_name: str = "", class_names: dict[int, str] | None = None):
+                 cameras: dict[str, Camera], model_name: str = "", class_names: dict[int, str] | None = None,
+                 camera_detectors: dict[str, CameraDetector] | None = None):
         self.bus, self.settings, self.detector, self.segmenter = bus, settings, detector, segmenter
         self.cameras = cameras
         self.model_name = model_name
         self.class_names = class_names or {}
+        default = CameraDetector(detector, segmenter, model_name, self.class_names)
+        self.detectors = {cid: (camera_detectors or {}).get(cid, default) for cid in cameras}
         self.opts = StepOptions(settings.mask_encoding, settings.depth_encoding, settings.depth_margin_px, SERVICE)
         self.cam_settings = {c.id: c for c in settings.cameras}
         self._lock = threading.Lock()  # one inference at a time: the detector session is shared
@@ -62,13 +69,17 @@ class VisionService:
             bus.serve(bus.keys.detect_query(cid), FrameRequest, lambda req, c=cid: self.on_detect(c, req))
 
     # -- one step ------------------------------------------------------------------------------
-    def process(self, camera_id: str, frame: CameraFrame) -> DetectionSet:
-        """Detect on ``frame``, publish the DetectionSet and (throttled) the frame."""
+    def process(self, camera_id: str, frame: CameraFrame, grab_ms: float | None = None) -> DetectionSet:
+        """Detect on ``frame`` with ``camera_id``'s detector, publish the DetectionSet and
+        (throttled) the frame; ``grab_ms``: the capture's time when it was asked for (kept in the
+        set's ``timings_ms`` as ``grab``)."""
+        d = self.detectors[camera_id]
         with self._lock:
             pub = self.det_pub[camera_id]
             seq = pub.header().seq
-            dets = detect_frame(frame, self.detector, self.segmenter, seq, self.model_name, self.class_names,
-                                self.opts)
+            dets = detect_frame(frame, d.detector, d.segmenter, seq, d.model_name, d.class_names, self.opts)
+        if grab_ms is not None:
+            dets.timings_ms["grab"] = round(grab_ms, 3)
         pub.put(dets)
         self._latest[camera_id] = frame
         if self.debug_frames is not None:
@@ -106,13 +117,15 @@ class VisionService:
         if req.camera_id != camera_id:
             return ErrorReply(code="bad_request", message=f"request names camera {req.camera_id}, key is {camera_id}")
         T = None if req.T_base_camera is None else np.asarray(req.T_base_camera, np.float64)
+        t0 = time.perf_counter()
         try:
             frame = self.cameras[camera_id].grab(T)
         except CameraError as exc:
             self.failures.grab_failed(camera_id, exc, streaming=False)
             return ErrorReply(code="internal", message=str(exc)[:4000])
+        grab_ms = (time.perf_counter() - t0) * 1e3  # the capture asked for: the reply reports it
         try:
-            return self.process(camera_id, frame)
+            return self.process(camera_id, frame, grab_ms)
         except BadFrameError as exc:  # counted and logged as in step()
             self.failures.frame_refused(camera_id, frame.frame_id, exc, streaming=False)
             return ErrorReply(code="bad_request", message=str(exc)[:4000])
@@ -131,10 +144,12 @@ def run(settings: VisionSettings) -> int:
 
     detector = build_detector(settings)  # fails here, before joining the bus, on a bad model
     segmenter = build_segmenter(settings, detector)
+    per_camera = build_camera_detectors(settings)
 
     def wire(rt: ServiceRuntime) -> Wired:
         cameras = {c.id: open_camera(c, rt.bus) for c in settings.cameras}
-        svc = VisionService(rt.bus, settings, detector, segmenter, cameras, detector.info.name, detector.info.names)
+        svc = VisionService(rt.bus, settings, detector, segmenter, cameras, detector.info.name, detector.info.names,
+                            per_camera)
 
         def close() -> None:
             svc.close()

@@ -15,6 +15,11 @@ from services.vision.decode import MaskMode
 
 #: The demo detector the project trains on twin renders and ships.
 DEMO_MODEL = Path(__file__).resolve().parent / "models" / "berry-seg-demo.onnx"
+#: The in-palm camera's detector, trained on the twin's palm views at the pre-grasp point
+#: (``python -m tools.train_detector --view palm``): the main model fragments that close-up.
+PALM_MODEL = Path(__file__).resolve().parent / "models" / "berry-palm-demo.onnx"
+#: The camera id the palm model is the default for.
+PALM_CAMERA_ID = "palm"
 
 
 class DetectorSettings(BaseModel):
@@ -71,6 +76,10 @@ class VisionSettings(ServiceSettings):
 
     cameras: list[CameraSettings] = Field(default_factory=_default_cameras, min_length=1)
     detector: DetectorSettings = Field(default_factory=DetectorSettings)
+    #: Camera id -> the model file that camera's frames go through instead of ``detector.model``
+    #: (every other detector setting is shared). Each id must be a configured camera and each file
+    #: must exist. By default the in-palm camera, when configured, uses :data:`PALM_MODEL`.
+    camera_models: dict[str, Path] = Field(default_factory=lambda: {PALM_CAMERA_ID: PALM_MODEL})
     segmenter: SegmenterSettings = Field(default_factory=SegmenterSettings)
     mask_encoding: MaskEncoding = "bitpacked"
     #: Encoding of the depth window under each box (raw on one machine; png across Wi-Fi).
@@ -90,3 +99,21 @@ class VisionSettings(ServiceSettings):
         if len(ids) != len(set(ids)):
             raise ValueError(f"camera ids must be unique, got {ids}")
         return self
+
+    @model_validator(mode="after")
+    def _camera_models(self) -> "VisionSettings":
+        ids = {c.id for c in self.cameras}
+        if "camera_models" not in self.model_fields_set:
+            # the default names the palm camera: it applies only where one is configured
+            self.camera_models = {k: v for k, v in self.camera_models.items() if k in ids}
+        unknown = sorted(set(self.camera_models) - ids)
+        if unknown:
+            raise ValueError(f"camera_models names cameras that are not configured: {unknown} (cameras: {sorted(ids)})")
+        missing = [f"{k}: {v}" for k, v in self.camera_models.items() if not Path(v).is_file()]
+        if missing:
+            raise ValueError(f"camera_models: no such model file: {', '.join(missing)}")
+        return self
+
+    def model_for(self, camera_id: str) -> Path:
+        """The model file camera ``camera_id``'s frames go through."""
+        return self.camera_models.get(camera_id, self.detector.model)

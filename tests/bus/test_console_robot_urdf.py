@@ -63,8 +63,8 @@ class Motion:
 def cell(tmp_path, robot):
     """(network, console client, motion starter); everything made is closed at the end."""
     net = FakeNetwork()
-    # A description path that does not exist: the console must not read one.
-    settings = OrchestratorSettings(robot="test", data_dir=tmp_path, robot_description=tmp_path / "absent.yaml")
+    # The orchestrator has no description path at all: the console gets the arm from motion.
+    settings = OrchestratorSettings(robot="test", data_dir=tmp_path)
     orch = Orchestrator(FakeBus(net, "test", "orchestrator"), settings).start()
     client = TestClient(create_app(orch, HttpSettings()))
     motions: list[Motion] = []

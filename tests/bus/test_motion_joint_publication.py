@@ -28,8 +28,9 @@ ROOT = Path(__file__).resolve().parents[2]
 ARM_SPEED_RAD_S = math.radians(30)
 #: The console's acceptance: the page says stopped within this of the arm stopping (s). Motion's
 #: share alone must stay below it (median; the bus, the console and the page add theirs). About
-#: 0.06 s of it is the rest rule itself (the first reading after the halt, then one 0.05 s poll);
-#: single stops take longer on a loaded machine (printed, not asserted).
+#: 0.05 s of it is the rest rule itself: the first reading after the halt (it waits out the
+#: driver's 0.02 s pacing behind the unanswered STOP), then one 25 ms later on the same 0.01 deg
+#: step; single stops take longer on a loaded machine (printed).
 STOPPED_WITHIN_S = 0.2
 #: The e-stop lands this long (s) after the arm starts (the discard motion from home lasts longer).
 ESTOP_AFTER_S = 0.4

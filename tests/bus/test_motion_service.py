@@ -361,3 +361,52 @@ def test_a_lost_arm_link_shows_in_the_joint_state_and_refuses_execution(cell):
     assert state is not None and not state.link_ok and state.link_error and state.refusal.startswith("arm link down")
     with pytest.raises(RemoteError):
         cell.execute(plan.plan_id)
+
+
+def bench_marigold():
+    """The flower bench's marigold at near-left, upright, trial 0, as a target whose camera frame is
+    the base frame: side 0 of its stem plans an approach from home whose slide crosses a singularity."""
+    import types
+
+    from services.integration.flower_bench import flower_cells, trial_scene
+
+    (cell,) = [c for c in flower_cells(["marigold"]) if c.position == "near-left" and c.tilt_rad == 0.0]
+    f = trial_scene(cell, 0).flowers[0]
+    T = f.T_base_target()
+    return types.SimpleNamespace(T_base_target=T, T_camera_target=T, plucking_point=f.cut_point)
+
+
+def test_a_side_whose_slide_cannot_be_planned_is_never_approached(cell, robot):
+    from services.orchestrator.cutter_steps import CUTTER_FRAME, SIDES_DEG, cutter_goals
+
+    target = bench_marigold()
+    cutter = {"tool_frame": CUTTER_FRAME, "fixed_roll": True}
+    start = cell.arm.true_tool_pose()
+    pre, cut = cutter_goals(target, SIDES_DEG[0])  # the cutter frame's poses: motion converts them
+    refused = cell.plan("approach", target="f0", T=pre, item_length_m=0.03, T_base_slide=cut, **cutter)
+    assert not refused.ok and "from the pre-grasp" in refused.reason
+    # Nothing moved, nothing is kept, and the interlock still refuses the slide itself.
+    assert cell.svc.counters["executions"] == 0
+    np.testing.assert_allclose(cell.arm.true_tool_pose(), start, atol=1e-9)
+    early = cell.plan("ingestion", target="f0", T=cut, **cutter)
+    assert not early.ok and "no approach has been executed" in early.reason
+    for side in SIDES_DEG[1:]:
+        pre, cut = cutter_goals(target, side)
+        approach = cell.plan("approach", target="f0", T=pre, item_length_m=0.03, T_base_slide=cut, **cutter)
+        if approach.ok:
+            break
+    assert approach.ok, approach.reason
+    np.testing.assert_allclose(approach.T_base_grasp, pre, atol=1e-9)  # the reply speaks the cutter frame
+    # A planned approach is no executed one: the slide may not be planned or run before it ran.
+    assert not cell.plan("ingestion", target="f0", T=cut, **cutter).ok
+    assert cell.execute(approach.plan_id).ok
+    slide = cell.plan("ingestion", target="f0", T=cut, approach_plan_id=approach.plan_id, **cutter)
+    assert slide.ok, slide.reason
+    assert cell.execute(slide.plan_id).ok
+    jaws = cell.arm.true_tool_pose() @ robot.model.T_tool_frame(CUTTER_FRAME)
+    assert np.linalg.norm(jaws[:3, 3] - cut[:3, 3]) < 2e-3
+
+
+def test_a_plan_for_a_frame_the_arm_does_not_have_is_a_bad_request(cell, grasp):
+    with pytest.raises(RemoteError, match="no tool frame 'laser'"):
+        cell.plan("approach", T=grasp, item_length_m=0.045, tool_frame="laser")

@@ -213,23 +213,32 @@ def test_an_unplannable_correction_keeps_the_first_pose(tmp_path):
 
 
 # -- against the twin's palm renders ------------------------------------------------------------------
+def goals_off_the_berry(berry, error_tool_m):
+    """(the true grasp pose of ``berry``, that pose moved ``error_tool_m`` (x, y in m) across the
+    tool axis, the tool at the moved pose's pre-grasp point), each 4x4 in metres."""
+    from services.twin.scene import frame_from_z
+
+    true_goal = grasp_pose(berry.centre, frame_from_z(-berry.growth_axis))
+    goal = true_goal.copy()
+    goal[:3, 3] += goal[:3, :3] @ [error_tool_m[0], error_tool_m[1], 0.0]
+    tool_at_pregrasp = goal.copy()
+    tool_at_pregrasp[:3, 3] -= 2 * berry.semi_major_m * goal[:3, 2]
+    return true_goal, goal, tool_at_pregrasp
+
+
 @pytest.mark.parametrize("alpha", [0.0, np.pi / 4])
 @pytest.mark.parametrize("error_tool_m", [(0.006, 0.0), (0.0, -0.008), (0.005, 0.005)])
 def test_correction_from_a_rendered_palm_view_removes_a_lateral_pose_error(alpha, error_tool_m):
     """A grasp pose off the true berry by a few mm across the tool axis, the palm camera rendered
     at its pre-grasp point, the berry's true visible mask as the detection: the corrected pose is
     back on the berry within a millimetre and a half."""
-    from services.twin.scene import frame_from_z, grid_scene
+    from services.twin.scene import grid_scene
     from services.twin.world import TwinWorld
 
     scene = grid_scene(440, alpha, seed=3)
     berry = scene.berries[0]
     length = 2 * berry.semi_major_m
-    true_goal = grasp_pose(berry.centre, frame_from_z(-berry.growth_axis))
-    goal = true_goal.copy()
-    goal[:3, 3] += goal[:3, :3] @ [error_tool_m[0], error_tool_m[1], 0.0]
-    tool_at_pregrasp = goal.copy()
-    tool_at_pregrasp[:3, 3] -= length * goal[:3, 2]
+    true_goal, goal, tool_at_pregrasp = goals_off_the_berry(berry, error_tool_m)
     r = TwinWorld(scene).render("palm", T_base_tool=tool_at_pregrasp, noise=False)
     inst = r.instance(berry.id)
     det = Detection(detection_id="b", class_id=0, class_name="blackberry", score=1.0,
@@ -241,3 +250,27 @@ def test_correction_from_a_rendered_palm_view_removes_a_lateral_pose_error(alpha
                                         item_width_m=2 * berry.semi_minor_m)
     assert d.detection_score == 2 and d.goal is not None
     assert np.linalg.norm(d.goal[:3, 3] - true_goal[:3, 3]) < 0.0015
+
+
+@pytest.mark.parametrize("error_tool_m", [(0.006, 0.0), (-0.004, 0.009)])
+def test_the_palm_models_detection_corrects_a_rendered_palm_view(error_tool_m):
+    """The same chain with the shipped palm model in place of the true mask: the vision step on
+    the rendered (noisy) palm frame finds the berry and the correction it gives puts the grasp
+    pose back on the berry within 2.5 mm (the tube takes a berry 8 mm off its axis as Complete)."""
+    from services.twin.scene import grid_scene
+    from services.twin.world import TwinWorld
+    from services.vision.detector import OnnxDetector
+    from services.vision.pipeline import detect_frame
+    from services.vision.settings import PALM_MODEL
+
+    scene = grid_scene(440, np.pi / 4, seed=11)
+    berry = scene.berries[0]
+    length = 2 * berry.semi_major_m
+    true_goal, goal, tool_at_pregrasp = goals_off_the_berry(berry, error_tool_m)
+    frame = TwinWorld(scene).camera_frame("palm", 1, T_base_tool=tool_at_pregrasp)
+    det = OnnxDetector(PALM_MODEL, threads=1)
+    palm = detect_frame(frame, det, None, 1, PALM_MODEL.name, det.info.names)
+    d = decisions.decide_image_recentre(goal, palm, "blackberry", length, PROFILE,
+                                        item_width_m=2 * berry.semi_minor_m)
+    assert d.detection_score == 2 and d.goal is not None, d.reason
+    assert np.linalg.norm(d.goal[:3, 3] - true_goal[:3, 3]) < 0.0025

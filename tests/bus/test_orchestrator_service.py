@@ -96,6 +96,10 @@ def test_picks_each_berry_in_order_and_records_every_step(tmp_path):
     events = cell.sent(RunEvent, "orchestrator/events")
     assert events[0].step == "run" and events[0].outcome == "started"
     assert any(e.step == "inflation" and e.score == 2 for e in events)
+    # The step log says so too: the re-centre step's record and event are "not performed", unscored.
+    recentre = [s for s in steps if s["step"] == "recentre"]
+    assert recentre and all(s["outcome"] == "not_performed" and s["score"] == NOT_PERFORMED for s in recentre)
+    assert [(e.outcome, e.score) for e in events if e.step == "recentre"] == [("not_performed", None)] * 2
 
 
 def test_low_confidence_and_unreachable_targets_are_skipped_with_a_reason(tmp_path):
@@ -238,9 +242,6 @@ def test_palm_camera_small_offset_needs_no_motion_and_missing_detection_is_parti
     assert s2.attempts[0].scores["recentre_detection"] == 1 and s2.attempts[0].outcome == "picked"
 
 
-ROBOT = Path(__file__).resolve().parents[2] / "deploy" / "robots" / "mycobot_pro_320.yaml"
-
-
 def test_flower_sequence_runs_the_profile_cut_action(tmp_path):
     cell = Cell(tmp_path, Script(targets=[make_target("m1", [0.2, 0, 0.1], crop="marigold", item_length_m=0.03)]))
     summary = cell.run(crop="marigold")
@@ -254,10 +255,11 @@ def test_flower_sequence_runs_the_profile_cut_action(tmp_path):
                                        ("motion", "plan:discard"), ("motion", "execute"), ("gripper", "release")]
     plans = [m for _, m in cell.peers.log if isinstance(m, PlanRequest) and m.kind in ("approach", "ingestion")]
     assert all(p.fixed_roll for p in plans)  # the cutter beside the tube: its roll is not free
-    # the slide ends with the description's cutter frame at the pose stage's plucking point
-    from services.motion import load_robot
-    T_tool_cutter = load_robot(ROBOT).model.T_tool_frame("cutter")
-    jaws = np.asarray(plans[-1].T_base_goal) @ T_tool_cutter
+    # The slide ends with the cutter's jaws at the pose stage's plucking point: the request names
+    # the description's cutter frame and motion (which loaded the description) turns it into the
+    # planning tool's goal; the orchestrator reads no robot description.
+    assert all(p.tool_frame == "cutter" for p in plans)
+    jaws = np.asarray(plans[-1].T_base_goal)
     np.testing.assert_allclose(jaws[:3, 3], [0.2, 0, 0.1], atol=1e-9)  # make_target's plucking point
     np.testing.assert_allclose(jaws[:3, 0], [0, 0, 1], atol=1e-9)  # across the stem: x down the growth axis (-axis)
 

@@ -102,17 +102,41 @@ def tool_moved(q: np.ndarray, dp: np.ndarray) -> np.ndarray:
     return q
 
 
-def test_a_harvest_cycle_graded_by_the_twin(rig):
-    svc, client, arm, board, clock = rig
-    # Hang the berry exactly where the tube is at a chosen arm pose, so the cycle does not depend
-    # on the IK's seeds: tool origin at its centre, tool z = -growth axis.
+def hang_berry_at_the_tube(svc):
+    """Hang the berry exactly where the tube is at a chosen arm pose, so a cycle does not depend
+    on the IK's seeds: tool origin at its centre, tool z = -growth axis. Returns the grasp and the
+    pull joints (rad)."""
     q_grasp = np.radians([5.0, -25.0, -70.0, 5.0, 60.0, 0.0])
     T = ROBOT.fk(q_grasp)
     berry = svc.world.scene.berries[0].model_copy(update={"centre": tuple(T[:3, 3]), "axis": tuple(-T[:3, 2])})
     svc.world.reset(svc.world.scene.model_copy(update={"berries": [berry]}))
     q_pull = tool_moved(q_grasp, 0.012 * berry.growth_axis)
     assert np.linalg.norm(ROBOT.fk(q_pull)[:3, 3] - (T[:3, 3] + 0.012 * berry.growth_axis)) < 1e-4
-    grasp_q = q_grasp
+    return q_grasp, q_pull
+
+
+def test_a_frame_shows_the_world_as_it_is_when_taken_not_as_the_last_physics_step_left_it(rig):
+    """The physics loop is not running here (on a loaded machine it may be late): the frame
+    request itself steps the world, so a berry pulled off its stem a moment ago is not drawn on it."""
+    svc, client, arm, board, clock = rig
+    q_grasp, q_pull = hang_berry_at_the_tube(svc)
+    svc.step()
+    arm.set_joints(q_grasp)
+    svc.step()
+    inflate(board, clock, 2.4)
+    svc.step()
+    assert truth(client).berries[0].state == "grabbed"
+    arm.set_joints(q_pull)
+    clock.t += 0.1
+    steps = svc.steps
+    client.query(client.keys.twin_camera("d415"), FrameRequest(camera_id="d415"), CameraFrame)
+    assert svc.steps == steps + 1
+    assert truth(client).berries[0].state == "detached"
+
+
+def test_a_harvest_cycle_graded_by_the_twin(rig):
+    svc, client, arm, board, clock = rig
+    grasp_q, q_pull = hang_berry_at_the_tube(svc)
 
     svc.step()
     assert truth(client).berries[0].state == "on_bush"

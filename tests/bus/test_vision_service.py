@@ -272,3 +272,49 @@ def test_detector_workers_sleep_between_frames(tmp_path):
 
     det = seg_model(tmp_path)
     assert det.session.get_session_options().get_session_config_entry(NO_SPINNING[0]) == "0"
+
+
+class StillCamera:
+    """A driver double that hands out one RGB image (no depth) as every frame."""
+
+    def __init__(self, camera_id: str, rgb: np.ndarray):
+        self.camera_id, self.rgb, self.seq = camera_id, rgb, 0
+
+    def grab(self, T_base_camera=None):
+        self.seq += 1
+        h, w = self.rgb.shape[:2]
+        intr = CameraIntrinsics(width=w, height=h, fx=300.0, fy=300.0, cx=w / 2, cy=h / 2)
+        return CameraFrame(header=Header(seq=self.seq, frame_id=f"{self.camera_id}-{self.seq}"),
+                           camera_id=self.camera_id, intrinsics=intr, rgb=ImagePlane.from_array(self.rgb),
+                           T_base_camera=T_base_camera)
+
+    def close(self):
+        pass
+
+
+def test_a_palm_request_is_answered_with_the_palm_models_detections(fake_bus):
+    """The in-palm camera's frames go through its own model (``camera_models``, by default the palm
+    model), the fixed camera's through the main one: the same close-up image gets the aimed-at
+    berry from the palm model on ``palm`` and the demo model's reply on ``d415``."""
+    from services.vision.factory import build_camera_detectors, build_detector
+    from services.vision.settings import DEMO_MODEL, PALM_MODEL
+    from tools.detector_data import render_view, target_found
+    from tools.train_detector import EVAL_SEED_BASE
+
+    settings = VisionSettings(robot="test", frame_publish_hz=0.0,
+                              cameras=[CameraSettings(id="d415"),
+                                       CameraSettings(id="palm", width=471, height=345, on_demand=True)])
+    main = build_detector(settings)
+    per_camera = build_camera_detectors(settings)
+    assert set(per_camera) == {"palm"} and per_camera["palm"].segmenter is None  # the seg head's masks
+    view = render_view(EVAL_SEED_BASE + 5_000, 0, "palm")  # held out from training
+    cams = {cid: StillCamera(cid, view.rgb) for cid in ("d415", "palm")}
+    VisionService(fake_bus("vision"), settings, main, None, cams, main.info.name, main.info.names, per_camera)
+    client = fake_bus("client")
+    ds = client.query(client.keys.detect_query("palm"), FrameRequest(camera_id="palm"), DetectionSet)
+    assert ds.model_name == PALM_MODEL.name and ds.camera_id == "palm" and ds.detections
+    assert all(d.class_name == "blackberry" and d.mask is not None for d in ds.detections)
+    boxes = np.array([d.box_xyxy for d in ds.detections])
+    assert target_found(view, boxes, np.array([d.score for d in ds.detections]), 0.25, 0.5)
+    other = client.query(client.keys.detect_query("d415"), FrameRequest(camera_id="d415"), DetectionSet)
+    assert other.model_name == DEMO_MODEL.name and other.camera_id == "d415"

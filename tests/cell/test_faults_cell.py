@@ -32,6 +32,7 @@ from services.integration.demo import _free_port, demo_env
 from services.orchestrator.records import RunStore
 
 from services.integration.soak import check_record
+from tests.support.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_CELL = REPO / "deploy" / "cell" / "sim.yaml"
@@ -42,6 +43,8 @@ FIGURES = os.environ.get("HARVEST_FAULT_FIGURES", "")
 pytestmark = pytest.mark.timeout(180)
 #: Generous CI bound (s) on e-stop -> arm stopped; the 100 ms requirement is checked in the benchmark.
 ESTOP_BOUND_S = 0.25
+#: After the typed fault, the gripper's state says the board is gone within this (s).
+BOARD_GONE_REPORTED_S = 0.3
 
 
 def record_figure(name: str, value: float, unit: str, note: str = "") -> None:
@@ -311,8 +314,12 @@ def test_unplugged_board_mid_inflation_is_a_typed_fault_with_the_pumps_off(cell)
         # Arduino does; one still powered vents by its own host watchdog), never still inflating.
         truth = cell.truth()
         assert truth.board_phase not in ("inflating", "holding"), truth.board_phase
-        # The service reports the board gone, and never pumps left on.
-        time.sleep(0.3)
+        # The service reports the board gone, and never pumps left on (within the 0.3 s it had).
+        def gone() -> bool:
+            s = cell.states[-1]
+            return not s.connected and s.fault == "board_gone" and not any(s.pumps_on)
+
+        wait_until(gone, BOARD_GONE_REPORTED_S)
         state = cell.states[-1]
         assert not state.connected and state.fault == "board_gone" and not any(state.pumps_on), state
         assert answered_s < 6.0 + 3.0, answered_s

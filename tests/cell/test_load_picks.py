@@ -9,7 +9,7 @@ import os
 import pytest
 
 from services.integration.soak import format_picks, run_pick_cycles
-from tests.support.cells import FULL_SPEED
+from tests.support.cells import ACCELERATED
 
 #: Two cycles: the second shows nothing of the first (scene, arm, gripper, record) leaks into it.
 CYCLES = int(os.environ.get("HARVEST_PICK_CYCLES", "2"))
@@ -17,7 +17,8 @@ CYCLES = int(os.environ.get("HARVEST_PICK_CYCLES", "2"))
 
 @pytest.mark.timeout(300)
 def test_pick_cycles_leave_complete_ordered_records(capsys, monkeypatch):
-    for name, value in FULL_SPEED.items():  # the cell's processes inherit this environment
+    # The benchmark's accelerated cell: records and ordering are checked, not the pick's pace.
+    for name, value in ACCELERATED.items():  # the cell's processes inherit this environment
         monkeypatch.setenv(name, value)
     r = run_pick_cycles(CYCLES)
     with capsys.disabled():

@@ -15,33 +15,26 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from schemas.base import Header
 from schemas.motion import ExecuteRequest, ExecuteResult, PlanRequest, PlanResult
 from services.common.bus import NoReply
 from services.motion import load_robot
 from services.motion.sim_arm import SimArmConfig, SimulatedArm, serve_arm_pty
+from tests.support.waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "deploy" / "config" / "motion.yaml"
 #: Issue 15's acceptance: the arm stops within 300 ms of the kill (median of 5).
 STOP_WITHIN_S = 0.3
 KILLS = 5
+#: How often the arm's motion is polled (s): the run-on after the kill is measured to this.
+ARM_POLL_S = 0.002
 
 
 def start_motion(env, log):
     return subprocess.Popen([sys.executable, "-m", "services.cli", "motion", "--config", str(CONFIG)], cwd=ROOT,
                             env=env, stdout=log, stderr=subprocess.STDOUT)
-
-
-def wait_until(cond, timeout_s: float, step_s: float = 0.002) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(step_s)
-    return True
 
 
 def test_motion_killed_mid_move_leaves_the_arm_stopped_within_the_horizon(router_endpoint, make_bus, tmp_path):
@@ -53,13 +46,16 @@ def test_motion_killed_mid_move_leaves_the_arm_stopped_within_the_horizon(router
                HARVEST_BUS__CONNECT=f'["{router_endpoint}"]', HARVEST_CACHE_DIR=str(tmp_path / "cache"))
     orch = make_bus("orchestrator")
     orch.declare_alive()
+    # One presence monitor for the whole test: a fresh one per poll would add a subscriber each
+    # time and could answer before its history (the token still there) has arrived.
+    presence = orch.watch_alive()
     run_on, travel = [], []
     log = open(tmp_path / "motion.log", "ab")
     try:
         for i in range(KILLS):
             proc = start_motion(env, log)
             try:
-                assert orch.watch_alive().wait_for(["motion"], timeout=90), "motion did not come up"
+                assert presence.wait_for(["motion"], timeout=90), "motion did not come up"
                 kind = "discard" if i % 2 == 0 else "home"
                 plan = orch.query(orch.keys.motion_plan(), PlanRequest(header=Header(), target_id="t", kind=kind),
                                   PlanResult, timeout=20)
@@ -72,17 +68,17 @@ def test_motion_killed_mid_move_leaves_the_arm_stopped_within_the_horizon(router
                         pass  # the service was killed before it could answer: expected
 
                 threading.Thread(target=execute, daemon=True).start()
-                assert wait_until(arm.is_moving, 10.0), "the arm never started"
+                assert wait_until(arm.is_moving, 10.0, ARM_POLL_S), "the arm never started"
                 time.sleep(0.4)  # well into the move (home <-> discard takes about 1.6 s at 30 %)
                 assert arm.is_moving()
                 q_kill = arm.true_joints()
                 proc.send_signal(signal.SIGKILL)
                 t_kill = time.monotonic()
-                assert wait_until(lambda: not arm.is_moving(), 5.0)
+                assert wait_until(lambda: not arm.is_moving(), 5.0, ARM_POLL_S)
                 run_on.append(time.monotonic() - t_kill)
                 travel.append(math.degrees(float(np.abs(arm.true_joints() - q_kill).max())))
                 proc.wait(timeout=10)
-                wait_until(lambda: not orch.watch_alive().is_alive("motion"), 10.0, 0.05)
+                wait_until(lambda: not presence.is_alive("motion"), 10.0, 0.05)
             finally:
                 if proc.poll() is None:
                     proc.kill()

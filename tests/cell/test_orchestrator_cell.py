@@ -41,6 +41,7 @@ def test_pick_overhead_is_wall_time_minus_what_the_peers_report(tmp_path):
     store.start_target("r1", "b1", 1)
     _step(store, "r1", "b1", "approach", {"plans": [{"planning_ms": 200.0}], "executions": [{"duration_s": 3.0}],
                                            "query_s": 3.25})
+    _step(store, "r1", "b1", "recentre", {"perception_s": 0.15, "query_s": 0.16})  # the palm frame
     _step(store, "r1", "b1", "inflation", {"duration_s": 2.0})
     _step(store, "r1", "b1", "release", {"duration_s": 0.5})
     store.finish_target("r1", "b1", "picked")
@@ -50,10 +51,10 @@ def test_pick_overhead_is_wall_time_minus_what_the_peers_report(tmp_path):
     wall_s = (rows["b1"].ended_ns - rows["b1"].started_ns) / 1e9
     got = pick_overheads_ms(store, "r1")
     assert len(got) == 1  # only picks count
-    assert got[0] == pytest.approx(1000 * (wall_s - 5.7), abs=1e-6)
+    assert got[0] == pytest.approx(1000 * (wall_s - 5.85), abs=1e-6)
     split = pick_overhead_breakdown(store, "r1")[0]
-    assert split.total_ms == pytest.approx(got[0])
-    assert split.orchestrator_ms == pytest.approx(1000 * (wall_s - 3.25), abs=1e-6)
+    assert split.total_ms == pytest.approx(got[0]) and split.perception_ms == pytest.approx(150.0)
+    assert split.orchestrator_ms == pytest.approx(1000 * (wall_s - 3.41), abs=1e-6)
     assert split.in_queries_ms == pytest.approx(split.total_ms - split.orchestrator_ms)
 
 

@@ -7,7 +7,9 @@ the gripper driver reconnects to the board, ``/health`` turns ok by itself and t
 
 The time from the twin's restart to ``/health`` ok is printed (and recorded as a fault figure when
 ``HARVEST_FAULT_FIGURES`` is set). The bounds are generous (a loaded 2-core machine), but the test
-fails when the links never come back."""
+fails when the links never come back. The cell is the benchmark's accelerated one (arm at top
+speed, board clock 4x): what is tested is the links' return, not how fast a pick moves. A recorded
+figure comes from the board's own clock instead (its 1 s boot is part of the recovery)."""
 
 from __future__ import annotations
 
@@ -23,11 +25,13 @@ import pytest
 from services.common.bus import Bus
 from services.common.cell import CellProcesses
 from services.integration.demo import _free_port, demo_env
-from tests.support.cells import FULL_SPEED
+from tests.support.cells import ACCELERATED, FULL_SPEED
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_CELL = REPO / "deploy" / "cell" / "sim.yaml"
 FIGURES = os.environ.get("HARVEST_FAULT_FIGURES", "")
+#: The cell's environment: the accelerated cell, unless the recovery time is recorded as a figure.
+CELL_ENV = FULL_SPEED if FIGURES else ACCELERATED
 
 pytestmark = pytest.mark.timeout(240)
 #: Cell start on a loaded 2-core machine (s): every service's token and the orchestrator's /health ok.
@@ -94,7 +98,7 @@ def _tail(procs: CellProcesses, name: str, lines: int = 20) -> str:
 
 def test_twin_restarted_while_idle_the_links_return_and_the_next_run_picks(tmp_path):
     port = _free_port()
-    procs = CellProcesses(SIM_CELL, env={**demo_env(CROP, port, tmp_path / "data"), **FULL_SPEED},
+    procs = CellProcesses(SIM_CELL, env={**demo_env(CROP, port, tmp_path / "data"), **CELL_ENV},
                           log_dir=tmp_path / "logs")
     procs.start()
     bus = Bus.open(procs.bus_settings, robot=procs.robot, service="twinrestarttest")
@@ -141,7 +145,7 @@ def test_twin_restarted_while_idle_the_links_return_and_the_next_run_picks(tmp_p
         except AssertionError as exc:
             raise AssertionError(f"{exc}\n--- motion ---\n{_tail(procs, 'motion')}\n--- gripper ---\n"
                                  f"{_tail(procs, 'gripper')}") from None
-        print(f"twin restart -> /health ok in {recovery_s:.2f} s")
+        print(f"twin restart -> /health ok in {recovery_s:.2f} s ({'board clock 1x' if FIGURES else 'board clock 4x'})")
         if FIGURES:
             with open(FIGURES, "a") as f:
                 f.write(json.dumps({"name": "twin_restart_to_health_ok", "value": recovery_s, "unit": "s",

@@ -132,6 +132,19 @@ def test_missing_recording_is_a_clear_error(tmp_path):
         open_camera(_settings(tmp_path / "none.db3", loop=False))
 
 
+def test_no_device_connected_is_refused_at_once_with_what_is_missing():
+    """With no recording named and no device on the bus, the driver refuses at once (librealsense's
+    pipeline would first look for a device for about 15 s)."""
+    if len(rs.context().query_devices()):
+        pytest.skip("a RealSense device is connected here")
+    import time
+
+    t0 = time.monotonic()
+    with pytest.raises(CameraError, match="no RealSense device is connected"):
+        open_camera(CameraSettings(id="d415", driver="realsense"))
+    assert time.monotonic() - t0 < 5.0  # generous: the device query itself takes ~0.1 s
+
+
 @pytest.mark.parametrize("name,model,n", [("none", "pinhole", 0), ("brown_conrady", "brown_conrady", 5),
                                           ("kannala_brandt4", "kannala_brandt4", 4), ("ftheta", "ftheta", 1)])
 def test_distortion_models_map_to_ours(name, model, n):

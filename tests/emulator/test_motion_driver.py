@@ -249,3 +249,25 @@ def test_a_landing_off_target_is_resent_then_confirmed(robot):
         arm.config.deviation_probability = 0.0
         assert driver.move_to(goal, speed_fraction=1.0).reached
         driver.close()
+
+
+def test_the_first_reading_after_a_stop_waits_for_its_acknowledgement_not_the_pacing(robot):
+    """A STOP goes out at once (:meth:`stop`); the controller acknowledges it within milliseconds,
+    and the next reading follows that acknowledgement instead of waiting out the pacing interval
+    behind an unanswered frame (a stop's "arm at rest" comes that much sooner)."""
+    pacing_s = 0.5  # far longer than the acknowledgement takes, so the two cannot be confused
+    arm = SimulatedArm(robot, SimArmConfig(deviation_probability=0.0), seed=3, powered=True)
+    server = serve_arm_pty(arm)
+    timing = DriverTiming(reply_timeout_s=0.5, retries=2, command_interval_s=pacing_s, poll_interval_s=0.01)
+    driver = MyCobotDriver(server.port_path, robot.joint_limits, timing=timing)
+    try:
+        driver.read_joints()
+        t0 = time.monotonic()
+        driver.stop()
+        q = driver.read_joints()
+        took = time.monotonic() - t0
+        assert q is not None and took < pacing_s / 2, took
+        assert wait_bytes(server, 0).count(P.encode_frame(P.Command.STOP)) == 1  # sent once, not resent
+    finally:
+        driver.close()
+        server.close()

@@ -15,7 +15,7 @@ from services.integration.flower_grading import POSE_COMPLETE_M, calyx_band, gra
 from services.motion import load_robot
 from services.motion.robot import with_fixed_roll
 from services.common.tool_frames import tool_goal_for
-from services.orchestrator.cutter_steps import PRECUT_STANDOFF_M, cut_pose, cutter_in_tool, precut_pose
+from services.orchestrator.cutter_steps import PRECUT_STANDOFF_M, cut_pose, precut_pose
 from services.twin.flower_cutting import CutterModel, FlowerCutting, in_jaws
 from services.twin.scene import FLOWER_STEM_RADIUS_M, FlowerSpec, PunnetSpec, Scene
 
@@ -37,8 +37,7 @@ def test_the_cut_pose_puts_the_cutter_frame_at_the_plucking_point_across_the_ste
 
 def test_the_planning_tool_goal_puts_the_description_cutter_frame_where_asked():
     robot = load_robot(DESCRIPTION)
-    T_tool_cutter = cutter_in_tool(DESCRIPTION)
-    np.testing.assert_allclose(T_tool_cutter, robot.model.T_tool_frame("cutter"), atol=1e-12)  # one description
+    T_tool_cutter = robot.model.T_tool_frame("cutter")
     T_cut = cut_pose(np.array([0.22, 0.05, 0.0]), np.array([0.0, 0.0, 1.0]))
     goal = tool_goal_for(T_cut, T_tool_cutter)
     assert np.allclose(goal @ T_tool_cutter, T_cut)
@@ -181,3 +180,62 @@ def test_the_demo_summary_names_every_flower_of_the_crop_attempted_or_why_not():
     assert lines[0] == "bench: 2 marigold flower(s) (and 1 of other species)"
     assert "  f0: attempted - t1: picked after 1 retry; severed 70.0 mm below its apex, disposed" in lines
     assert any(line.startswith("  f9: not attempted: not detected") for line in lines)
+
+
+def test_the_field_twin_scatters_each_calyx_about_the_research_line_and_the_ideal_does_not():
+    from services.twin.errors import CALYX_RESIDUAL_PARAMETERS, TrialFaults, load_profile
+
+    field, ideal = load_profile("field"), load_profile("ideal")
+    faults = TrialFaults(field, seed=5, trial=3)
+    assert faults.calyx_offset_m("f0", "marigold") == faults.calyx_offset_m("f0", "marigold")  # one flower, one draw
+    assert TrialFaults(ideal, seed=5, trial=3).calyx_offset_m("f0", "marigold") == 0.0
+    assert faults.calyx_offset_m("f0", "rose") == 0.0  # no spread given: on the line
+    # Derived from Table 6.1: the upper line stands 1.4395 sigma above the regression line.
+    for species, name in CALYX_RESIDUAL_PARAMETERS.items():
+        slope, regression, upper = plucking_lines(species)
+        assert field.value(name) == pytest.approx((upper - regression) / 1000 / 1.4395, abs=1e-4)
+        draws = np.array([TrialFaults(field, seed=1, trial=t).calyx_offset_m("f0", species) for t in range(400)])
+        assert abs(draws.mean()) < 0.25 * field.value(name) and draws.std() == pytest.approx(field.value(name), rel=0.15)
+        # About 7.5 % of flowers have their calyx below the research's upper line (4 of 60 in its test set).
+        assert 0.03 < np.mean(draws > (upper - regression) / 1000) < 0.13
+
+
+def test_a_calyx_below_the_research_line_makes_the_plucking_point_too_shallow():
+    from services.integration.flower_grading import grade_pose
+
+    deep = _truth(None).model_copy(update={"calyx_offset_m": 0.035})  # beyond the 30.8 mm safety offset
+    calyx, band = calyx_band(deep)
+    assert calyx == pytest.approx((0.66 * 50 + 7.10) / 1000 + 0.035)
+    assert band - calyx == pytest.approx((37.91 - 7.10) / 1000 + POSE_COMPLETE_M)
+    at_rule = np.asarray(deep.cut_point)  # the research's upper line at the true diameter
+    assert grade_pose(at_rule, _truth(None))[0] == 2
+    score, why = grade_pose(at_rule, deep)
+    assert score == 0 and "too shallow" in why
+    assert grade_cut_depth(deep.model_copy(update={"severed_depth_m": float(deep.cut_depth_m)}))[0] == 0
+    shallow = _truth(None).model_copy(update={"calyx_offset_m": -0.025})  # the calyx 25 mm above the line
+    assert grade_cut_depth(shallow.model_copy(update={"severed_depth_m": float(shallow.cut_depth_m)}))[0] == 1
+
+
+def test_a_severed_flower_keeps_its_drawn_calyx_offset_in_the_truth():
+    from services.twin.errors import TrialFaults, load_profile
+
+    f = flower()
+    world, board = World([f]), Board()
+    world.faults = TrialFaults(load_profile("field"), seed=2, trial=1)
+    cutting = FlowerCutting(np.eye(4))
+    cutting.step(world, board, jaws_at(f.cut_point), 0.0)
+    board.jaw, board.cuts = 1.0, [CutEvent(1.0, 2 * FLOWER_STEM_RADIUS_M)]
+    cutting.step(world, board, jaws_at(f.cut_point), 1.0)
+    assert not world.scene.flowers  # severed: no longer on the bench
+    truth = cutting.annotate(types_truth([]))
+    (msg,) = truth.flowers
+    assert msg.calyx_offset_m == world.faults.calyx_offset_m("f0", "marigold") != 0.0
+
+
+def types_truth(flowers):
+    """A truth message holding only ``flowers`` (what the cutting annotates)."""
+    from schemas.base import Header
+    from schemas.twin import TwinTruth
+
+    return TwinTruth(header=Header(source="twin"), scene_name="t", scene_kind="flowers", scene_seed=0, trial=1,
+                     sim_time_s=0.0, flowers=flowers)

@@ -78,3 +78,19 @@ def test_the_grader_judges_approach_from_where_the_tube_truly_stood():
                        palm=True)
     assert with_palm["recentre"] == 2 and with_palm["recentre_detection"] == 2
     assert [name for name, _ in JUDGES][0] == "pose"
+
+
+def test_a_field_report_names_what_the_twin_lacks_beside_each_sub_task_left_at_100_percent():
+    from services.integration.bench import not_modelled_lines
+
+    failed_grab = {**NO_PALM, "grab": 0, "detach": None, "dispose": None, "release": None}
+    table = score_table([Trial("c", NO_PALM), Trial("c", failed_grab)], BLACKBERRY_SUBTASKS)
+    lines = not_modelled_lines(table, list(BLACKBERRY_SUBTASKS))
+    named = {ln.split()[1] for ln in lines if ln.startswith("- ")}
+    assert "ingestion" in named and "approach" in named  # both at 100 % here
+    assert "grab" not in named and "recentre" not in named  # failed once; not performed
+    assert any("compliant pedicel" in ln for ln in lines if ln.startswith("- ingestion"))
+    everything_failed = score_table([Trial("c", {**NO_PALM, "detection": 0, "pose": None, "approach": None,
+                                                 "ingestion": None, "grab": None, "detach": None, "dispose": None,
+                                                 "release": None})], BLACKBERRY_SUBTASKS)
+    assert not_modelled_lines(everything_failed, list(BLACKBERRY_SUBTASKS)) == []

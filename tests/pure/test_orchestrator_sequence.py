@@ -11,6 +11,7 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 from schemas import Header, PlanResult
 from services.orchestrator import sequence as seq
 from services.integration.scripted import make_target
+from services.orchestrator.chain import NOT_PERFORMED
 from services.orchestrator.sequence import SEQUENCES, SequenceViolation, Step, TargetChain
 
 from tests.support.sequence_driver import H, T, ChainMachine, command, finish_step, ok_plan, run_motion  # noqa: F401
@@ -74,6 +75,27 @@ def test_a_receipt_of_another_approach_plan_is_refused():
     retry.complete(Step.RECENTRE, 2)
     with pytest.raises(SequenceViolation, match="plan"):
         seq.ingestion_request(retry, r_first, T, H, 0.045)
+
+
+def test_only_an_optional_step_may_be_not_performed_and_the_chain_goes_on_after_it():
+    """Re-centre without an in-palm camera is not performed: the chain lets ingestion follow from
+    the approach; no other step may claim it, so nothing else is skipped that way."""
+    target = make_target("b1", [0.2, 0.0, 0.3])
+    chain = TargetChain("run1", "b1")
+    chain.begin(Step.SELECT, None)
+    with pytest.raises(ValueError, match="0, 1 or 2"):
+        chain.complete(Step.SELECT, NOT_PERFORMED)
+    r = chain.complete(Step.SELECT, 2)
+    req = seq.approach_request(chain, r, target, H, 0.045)
+    run_motion(chain, Step.APPROACH, req, "approach-A")
+    r = chain.complete(Step.APPROACH, 2, "approach-A")
+    chain.begin(Step.RECENTRE, r)
+    r = chain.complete(Step.RECENTRE, NOT_PERFORMED)
+    assert r is not None and r.score == NOT_PERFORMED and not chain.closed
+    req = seq.ingestion_request(chain, r, T, H, 0.045)
+    run_motion(chain, Step.INGESTION, req, "ingestion-A")
+    with pytest.raises(ValueError, match="0, 1 or 2"):
+        chain.complete(Step.INGESTION, NOT_PERFORMED, "ingestion-A")
 
 
 def test_unsatisfactory_step_closes_the_attempt():

@@ -3,8 +3,9 @@
 The demo detector was trained on twin renders of berries and flowers only; it has never seen a
 calibration board, and it calls the board's black squares blackberries. This file records that
 behaviour (so a retrain with boards among the negatives shows up here as a failure to update),
-what the pose stage already does with those detections, and the shape evidence a planarity gate
-in the pose stage would use.
+the shape evidence, and the pose stage's solidity gate (the blackberry profile's ``min_flatness``,
+services/pose/solidity.py) refusing every board square while the twin's berries, occluded or not,
+still pass it.
 """
 
 from __future__ import annotations
@@ -15,13 +16,17 @@ import pytest
 
 from schemas.base import Header
 from schemas.camera import CameraFrame, CameraIntrinsics, ImagePlane
+from schemas.vision import DetectionSet
 from services.integration.calibration_twin import intrinsics_board_poses, twin_truth
 from services.operator.charuco import load_board, render_board
 from services.pose.cloud import extract_cloud
 from services.pose.crops import load_crop
+from services.pose.estimate import estimate_pose
 from services.pose.pca import principal_axes
 from services.pose.pipeline import estimate_detection, mask_on_depth_window
-from services.pose.synthetic import D415_INTRINSICS, ItemScene, random_axis, render_item
+from services.pose.solidity import FLAT_CLOUD, check_solid
+from services.pose.synthetic import D415_INTRINSICS, ItemScene, random_axis, random_leaves, render_item
+from services.pose.targets import estimate_targets
 from services.vision.detector import OnnxDetector
 from services.vision.pipeline import detect_frame
 from services.vision.settings import DEMO_MODEL
@@ -30,6 +35,8 @@ from services.vision.settings import DEMO_MODEL
 BOARD_DEPTH_NOISE_MM = 1.0
 N_BOARD_VIEWS = 3
 N_BERRIES = 20
+#: Twin-rendered arm-held berries run with and without the gate.
+N_TWIN_TRIALS = 30
 
 
 @pytest.fixture(scope="module")
@@ -62,21 +69,55 @@ def test_the_demo_detector_calls_board_squares_blackberries(board_detections):
     assert max(d.score for d in detections) > 0.7
 
 
-def test_the_pose_stage_skips_most_of_them_but_not_all(board_detections):
-    """A square's cloud has no growth axis (elongation near 1), so its axis confidence is low and
-    most poses fall below the crop's ``min_confidence``; a diagonal pair of squares is elongated
-    enough to pass now and then. Measured on the 3 views here: 36 detections, 1 above."""
+def test_no_board_square_passes_the_pose_stage(board_detections):
+    """Before the solidity gate, 1 of these 36 detections passed the blackberry profile's
+    ``min_confidence`` (a diagonal pair of squares is elongated enough); now every one is refused
+    as a flat cloud, and the service counts them under that name."""
     detections, intr = board_detections
     crop = load_crop("blackberry")
     outcomes = [estimate_detection(d, intr, crop) for d in detections]
-    passing = [o.pose.confidence for o in outcomes if o.ok and o.pose.confidence >= crop.harvest.min_confidence]
-    assert len(passing) <= 0.1 * len(detections), passing
+    assert not [o for o in outcomes if o.ok]
+    assert [o.rejection for o in outcomes] == [FLAT_CLOUD] * len(outcomes)
+    ds = DetectionSet(header=Header(seq=1, frame_id="board"), camera_id="d415", image_width=intr.width,
+                      image_height=intr.height, intrinsics=intr, detections=detections)
+    found = estimate_targets(ds, {"blackberry": crop}, None)
+    assert found.targets == [] and found.skipped == {FLAT_CLOUD: len(detections)}
+
+
+def _berry_views(rng, n, leaves_cover=0.0):
+    """Twin renders (services.pose.synthetic) of blackberry-sized spheroids at 0.3-0.6 m, tilted
+    up to 80 degrees, optionally half hidden by a leaf."""
+    for _ in range(n):
+        centre = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), rng.uniform(0.3, 0.6)])
+        leaves = random_leaves(centre, rng, cover=leaves_cover) if leaves_cover else []
+        yield render_item(ItemScene(center=centre, axis=random_axis(np.radians(rng.uniform(0, 80)),
+                                                                    np.array([0.0, 1.0, 0.0]), rng),
+                                    leaves=leaves), rng=rng)
+
+
+@pytest.mark.parametrize("cover", [0.0, 0.5])
+def test_twin_berries_still_pass_the_gate(cover):
+    """Every berry cloud clears the gate, a leaf hiding up to half of it or not, and gets a pose."""
+    crop = load_crop("blackberry")
+    rng = np.random.default_rng(7)
+    clouds, poses = 0, 0
+    for view in _berry_views(rng, N_BERRIES, cover):
+        cloud = extract_cloud(view.depth, view.mask, D415_INTRINSICS, crop.cloud, origin=view.origin)
+        if not cloud.ok:
+            continue
+        clouds += 1
+        assert check_solid(cloud.points, crop.min_flatness) is None, principal_axes(cloud.points).flatness
+        pose = estimate_pose(cloud.points, crop, mask=view.mask, intrinsics=D415_INTRINSICS, depth=view.depth,
+                             origin=view.origin)
+        poses += pose.method != "failed"
+    assert clouds >= 15 and poses == clouds
 
 
 def test_a_board_cloud_is_flat_where_a_berry_is_not(board_detections):
-    """The evidence for a planarity gate in the pose stage: PCA flatness sqrt(l3/l2) of a board
-    square's cloud (one square or a diagonal pair) measured 0.07-0.23 at 1 mm depth noise; a
-    berry's visible half 0.41 and more. The bounds leave that gap, not a threshold to pick."""
+    """The evidence for the solidity gate: PCA flatness sqrt(l3/l2) of a board square's cloud (one
+    square or a diagonal pair) measured 0.07-0.23 at 1 mm depth noise; a berry's visible half 0.41
+    and more. The profile's bound (0.317) is derived from the berry's geometry and the D415's
+    noise (tests/pure/test_pose_solidity.py), not picked in this gap; it lies inside it."""
     detections, intr = board_detections
     crop = load_crop("blackberry")
     board = []
@@ -85,14 +126,29 @@ def test_a_board_cloud_is_flat_where_a_berry_is_not(board_detections):
         cloud = extract_cloud(depth, mask, intr, crop.cloud, origin=origin)
         if cloud.ok:
             board.append(principal_axes(cloud.points).flatness)
-    rng = np.random.default_rng(0)
     berries = []
-    for _ in range(N_BERRIES):
-        centre = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), rng.uniform(0.3, 0.6)])
-        view = render_item(ItemScene(center=centre, axis=random_axis(np.radians(rng.uniform(0, 80)),
-                                                                     np.array([0.0, 1.0, 0.0]), rng)), rng=rng)
+    for view in _berry_views(np.random.default_rng(0), N_BERRIES):
         cloud = extract_cloud(view.depth, view.mask, D415_INTRINSICS, crop.cloud, origin=view.origin)
         if cloud.ok:
             berries.append(principal_axes(cloud.points).flatness)
     assert len(board) >= 10 and len(berries) >= 15
     assert max(board) < 0.3 and min(berries) > 0.35, (max(board), min(berries))
+    assert max(board) < crop.min_flatness < min(berries)
+
+
+def test_the_gate_costs_no_pickable_twin_berry(monkeypatch):
+    """Arm-held berries rendered by the twin (leaves in front, the pose evaluation's scenes): the
+    berries the gate refuses are ones whose pose would have fallen below the profile's
+    ``min_confidence`` anyway (on 110 such berries and 40 bush berries it refused 2, partly hidden,
+    at confidences 0.04 and 0.22). Each trial runs once with the gate and once without."""
+    import services.pose.pipeline as pipeline
+    from services.integration.pose_eval import run_berry_trials
+
+    crop = load_crop("blackberry")
+    gated = run_berry_trials(N_TWIN_TRIALS, 0)
+    monkeypatch.setattr(pipeline, "check_solid", lambda points, min_flatness: None)
+    ungated = run_berry_trials(N_TWIN_TRIALS, 0)
+    lost = [(a, b) for a, b in zip(gated, ungated) if not a.ok and b.ok]
+    assert all(a.reason.startswith("cloud is flat") for a, _ in lost)  # only the gate differs
+    assert [b for _, b in lost if b.confidence >= crop.harvest.min_confidence] == []
+    assert sum(a.ok for a in gated) >= 0.9 * N_TWIN_TRIALS

@@ -26,17 +26,19 @@ parameters:
     source: "thesis ch. 7: sporadic offsets between 1 and 4 mm from the target"
   handeye_translation_sigma_m:
     # The residual a calibration leaves: this project's hand-eye calibration on the twin with the
-    # arm at its datasheet error (Park, 15 poses, arm error sd 0.5 mm): median 0.37 mm translation.
-    # A 3-D Gaussian's median length is 1.54 sigma, so 0.37 / 1.54 per axis. A real board, real
+    # arm at a Gaussian error of sd 0.5 mm (Park, 15 poses): median 0.436 mm translation
+    # (remeasured 2026-12-17 with the current calibration code; 0.370 mm before). A 3-D
+    # Gaussian's median length is 1.54 sigma, so 0.436 / 1.54 per axis. A real board, real
     # detection and a real arm leave at least this.
-    value: 0.00024
+    value: 0.00028
     unit: m
-    source: "BENCHMARKS.md, Hand-eye calibration (twin): park, arm error sd 0.5 mm, median 0.370 mm"
+    source: "BENCHMARKS.md, Hand-eye calibration (twin): park, arm error sd 0.5 mm, median 0.436 mm"
   handeye_rotation_sigma_rad:
-    # The same calibration's rotation residual: median 0.0319 deg; per axis 0.0319 / 1.54 deg.
-    value: 0.00036
+    # The same calibration's rotation residual: median 0.0250 deg (0.0319 before the remeasure);
+    # per axis 0.0250 / 1.54 deg.
+    value: 0.00028
     unit: rad
-    source: "BENCHMARKS.md, Hand-eye calibration (twin): park, arm error sd 0.5 mm, median 0.0319 deg"
+    source: "BENCHMARKS.md, Hand-eye calibration (twin): park, arm error sd 0.5 mm, median 0.0250 deg"
   depth_scale_sigma:
     # The D415's absolute depth error, read as a 3-sigma bound (as the arm's datasheet
     # repeatability is): 2 % / 3. UNVERIFIED: neither SPEC.md nor the thesis gives a D415 depth
@@ -69,3 +71,25 @@ parameters:
     value: 0.117
     unit: per grab
     source: "ASSUMPTION: thesis Table 8.1 grab failures (23.4 %) split equally between the two causes ch. 8 names"
+  # Each flower's calyx height (apex to plucking point, h) scatters about the research's regression
+  # line on the head's diameter (thesis 6.6.2, Table 6.1, 300 flowers measured with a caliper, 4.1.3).
+  # DERIVED, not a published figure: the thesis states no residual spread. It gives the regression
+  # line and a translated line, "the upper boundary of the 85% confidence interval", per species.
+  # Read as the upper limit of a two-sided 85 % band for single flowers with Gaussian residuals,
+  # the offset between the lines is z(0.925) = 1.4395 sigma; sigma = offset / 1.4395. That reading
+  # predicts 7.5 % of flowers above the upper line, and the thesis's test set had 4 of 60 (6.7 %:
+  # 2 marigolds, 1 snapdragon, 1 pansy); a one-sided reading (z = 1.036, 15 %) fits it worse, and
+  # a band for the mean line would imply a spread far beyond the heads' size. Offsets: marigold
+  # 37.91 - 7.10 = 30.81 mm, snapdragon 34.57 - 5.33 = 29.24 mm, pansy 43.20 - 26.33 = 16.87 mm.
+  calyx_residual_sd_marigold_m:
+    value: 0.0214
+    unit: m
+    source: "DERIVED: thesis Table 6.1, (37.91 - 7.10) mm / 1.4395 (upper line of a two-sided 85 % band, Gaussian residuals)"
+  calyx_residual_sd_snapdragon_m:
+    value: 0.0203
+    unit: m
+    source: "DERIVED: thesis Table 6.1, (34.57 - 5.33) mm / 1.4395 (upper line of a two-sided 85 % band, Gaussian residuals)"
+  calyx_residual_sd_pansy_m:
+    value: 0.0117
+    unit: m
+    source: "DERIVED: thesis Table 6.1, (43.20 - 26.33) mm / 1.4395 (upper line of a two-sided 85 % band, Gaussian residuals)"

@@ -41,3 +41,15 @@ parameters:
     value: 0.0
     unit: per grab
     source: "off (the ideal twin)"
+  calyx_residual_sd_marigold_m:
+    value: 0.0
+    unit: m
+    source: "off (the ideal twin: every calyx on the research's regression line)"
+  calyx_residual_sd_snapdragon_m:
+    value: 0.0
+    unit: m
+    source: "off (the ideal twin: every calyx on the research's regression line)"
+  calyx_residual_sd_pansy_m:
+    value: 0.0
+    unit: m
+    source: "off (the ideal twin: every calyx on the research's regression line)"

@@ -135,6 +135,9 @@ class ConsoleFeed:
         #: Called (no arguments, same rules) on every joint state only: the arm's state goes out at
         #: once, the gripper's at a rate of the channel's choosing.
         self.joint_listeners: list = []
+        #: Called (no arguments, same rules) on a joint state whose arm motion ("moving",
+        #: "stopping", "stopped") differs from the one before: the channel sends it without pacing.
+        self.motion_listeners: list = []
         #: Called with the camera id (from the bus's thread; must not block) on every detection
         #: set: vision publishes one per processed frame, just before that frame is its latest.
         self.detection_listeners: list = []
@@ -155,7 +158,11 @@ class ConsoleFeed:
 
     # -- callbacks (store only) ------------------------------------------------------------------
     def _on_joints(self, msg: JointState) -> None:
+        before = self._joints[-1][1] if self._joints else None
         self._joints.append((time.monotonic(), msg))
+        changed = before is None or arm_motion(before.moving, before.estopped) != arm_motion(msg.moving, msg.estopped)
+        for listener in list(self.motion_listeners) if changed else []:
+            listener()
         for listener in list(self.joint_listeners):
             listener()
         self._notify()

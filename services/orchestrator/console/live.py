@@ -9,10 +9,15 @@ The server pushes, as they happen:
 - ``{"type": "no-frame", camera, reason}`` when vision has no picture (sent when the reason changes);
 - ``{"type": "arm", arm, gripper, view, sent_ns}`` (``sent_ns``: wall-clock ns when it left, so
   the page can tell the arm state's age on arrival) on every joint state (at most every
-  ``STATE_MIN_INTERVAL_S``), so the page shows the arm stopped as soon as the motion service says
-  so, and on gripper states alone at most every ``GRIPPER_PUSH_S``.
+  ``STATE_MIN_INTERVAL_S``, except one that changes the arm's motion: that goes at once), so the
+  page shows the arm stopped as soon as the motion service says so, and on gripper states alone
+  at most every ``GRIPPER_PUSH_S``.
 
-The page may send ``{"camera": "<id>"}`` to switch cameras. Browsers cannot put a bearer token on
+The page may send ``{"camera": "<id>"}`` to switch cameras, and ``{"ack": "<frame id>"}`` once it
+has taken each picture: from its first ack on, a page has at most ``FRAMES_IN_FLIGHT`` pictures
+unacknowledged (the next waits for an ack, at most ``FRAME_ACK_WAIT_S``, and is the newest picture
+when it goes), so on a page slower than the camera pictures never queue up on the socket ahead of
+an arm state, and the page shows the newest picture rather than a backlog. Browsers cannot put a bearer token on
 a WebSocket, so the page first gets a one-use ticket from ``POST /console/api/live-ticket`` (an
 ordinary API call, behind the trigger's token) and connects with ``?ticket=``.
 """
@@ -47,7 +52,15 @@ FRAME_FALLBACK_S = 0.5
 FRAME_RETRY_S = 0.01
 #: ... this many times at most (50 ms in all, far above that moment even on a loaded machine).
 FRAME_RETRIES = 5
-#: Fastest state push (s): 50 Hz, above the motion service's and the board's publish rates.
+#: A page that acknowledges pictures gets the next one after its ack of the last, or after this
+#: long (s) without it (a stalled page still sees the camera, at 2 fps).
+FRAME_ACK_WAIT_S = 0.5
+#: Pictures a page may have unacknowledged: one being drawn and one on its way, so a page whose
+#: round trip is up to two frame periods still gets the camera's rate, and never more backlog.
+FRAMES_IN_FLIGHT = 2
+#: Fastest state push (s): 50 Hz, above the board's publish rate and the motion service's while the
+#: arm moves under a plan (one per 0.05 s poll); while it comes to rest motion reads it every
+#: 0.01 s, and a state that changes the arm's motion (the stop) skips this wait.
 STATE_MIN_INTERVAL_S = 0.02
 #: A state message woken by gripper states alone goes out at most this often (s): the board
 #: publishes at up to 50 Hz, and a page on a slow machine would spend its time redrawing them
@@ -112,6 +125,10 @@ class _Session:
         self.frame_wake = asyncio.Event()
         self.state_wake = asyncio.Event()
         self.joint_wake = asyncio.Event()
+        self.motion_wake = asyncio.Event()
+        self.acks = False  # the page acknowledges pictures (from its first ack on)
+        self.unacked = 0  # pictures sent since the page's last ack
+        self.frame_acked = asyncio.Event()
 
     def _set(self, event: asyncio.Event) -> None:
         try:
@@ -129,10 +146,14 @@ class _Session:
     def _on_joint_state(self) -> None:
         self._set(self.joint_wake)
 
+    def _on_motion_change(self) -> None:
+        self._set(self.motion_wake)
+
     async def serve(self) -> None:
         self.feed.detection_listeners.append(self._on_detections)
         self.feed.listeners.append(self._on_state)
         self.feed.joint_listeners.append(self._on_joint_state)
+        self.feed.motion_listeners.append(self._on_motion_change)
         tasks = [asyncio.create_task(c) for c in (self._frames(), self._states(), self._receive())]
         try:
             done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
@@ -145,6 +166,7 @@ class _Session:
             self.feed.detection_listeners.remove(self._on_detections)
             self.feed.listeners.remove(self._on_state)
             self.feed.joint_listeners.remove(self._on_joint_state)
+            self.feed.motion_listeners.remove(self._on_motion_change)
 
     async def _send(self, text: str, blob: bytes | None = None) -> None:
         async with self.send_lock:
@@ -156,9 +178,14 @@ class _Session:
         while True:
             msg = await self.ws.receive_text()
             try:
-                want = json.loads(msg).get("camera", "")
+                asked = json.loads(msg)
+                want, ack = asked.get("camera", ""), asked.get("ack")
             except (ValueError, AttributeError):
-                continue  # not an object: ignored, as is anything but a camera switch
+                continue  # not an object: ignored, as is anything but a camera switch or an ack
+            if ack is not None:
+                self.acks = True
+                self.unacked = max(0, self.unacked - 1)
+                self.frame_acked.set()
             if isinstance(want, str) and want in self.feed.cameras:
                 self.camera = want
                 self.frame_wake.set()
@@ -166,6 +193,8 @@ class _Session:
     async def _frames(self) -> None:
         last_id, last_reason = "", ""
         while True:
+            if self.acks:  # room for a picture first, so the one chosen below is the newest
+                await self._room_for_a_picture()
             try:
                 await asyncio.wait_for(self.frame_wake.wait(), FRAME_FALLBACK_S)
                 announced = True
@@ -197,7 +226,19 @@ class _Session:
             meta = {"type": "frame", "camera": pic.camera_id, "frame_id": pic.frame_id, "stamp_ns": pic.stamp_ns,
                     "age_s": None if age_s is None else round(age_s, 3), "detections": pic.detections,
                     "detections_frame_id": pic.detections_frame_id, "target_id": pic.target_id}
+            self.unacked += 1
             await self._send(json.dumps(meta), pic.jpeg)
+
+    async def _room_for_a_picture(self) -> None:
+        """Until fewer than ``FRAMES_IN_FLIGHT`` pictures are unacknowledged; after
+        ``FRAME_ACK_WAIT_S`` without an ack the oldest counts as lost (a stalled page still sees
+        the camera, slowly)."""
+        while self.unacked >= FRAMES_IN_FLIGHT:
+            self.frame_acked.clear()  # no await since the check: an ack cannot have slipped in
+            try:
+                await asyncio.wait_for(self.frame_acked.wait(), FRAME_ACK_WAIT_S)
+            except asyncio.TimeoutError:
+                self.unacked = FRAMES_IN_FLIGHT - 1
 
     async def _states(self) -> None:
         while True:
@@ -207,10 +248,14 @@ class _Session:
                 pass
             self.state_wake.clear()
             self.joint_wake.clear()
+            self.motion_wake.clear()
             msg = {"type": "arm", "arm": self.feed.arm(), "gripper": self.feed.gripper(), **self.state_view(),
                    "sent_ns": time.time_ns()}
             await self._send(json.dumps(msg))
-            await asyncio.sleep(STATE_MIN_INTERVAL_S)
+            try:  # paced, but the arm's change of motion (its stop) goes at once
+                await asyncio.wait_for(self.motion_wake.wait(), STATE_MIN_INTERVAL_S)
+            except asyncio.TimeoutError:
+                pass
             if not self.joint_wake.is_set():  # gripper states alone wait; a joint state goes at once
                 try:
                     await asyncio.wait_for(self.joint_wake.wait(), GRIPPER_PUSH_S - STATE_MIN_INTERVAL_S)

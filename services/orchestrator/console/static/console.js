@@ -308,9 +308,10 @@ function renderRun(run) {
 function appendSteps(steps) {
   const ol = $("steps");
   for (const s of steps) {
-    const score = s.score === null ? "" : ` [${s.score}]`;
+    // A step not performed (score -1) has no task-based score to show.
+    const score = s.score === null || s.score < 0 ? "" : ` [${s.score}]`;
     const who = s.target_id ? s.target_id + " " : "";
-    const li = el("li", `${fmtTime(s.started_ns)} ${who}${s.step}: ${s.outcome}${score}${s.detail ? " – " + s.detail : ""}`,
+    const li = el("li", `${fmtTime(s.started_ns)} ${who}${s.step}: ${s.outcome.replace("_", " ")}${score}${s.detail ? " – " + s.detail : ""}`,
                   "outcome-" + s.outcome);
     li.dataset.step = s.step;
     li.dataset.outcome = s.outcome;
@@ -438,7 +439,12 @@ async function connectLive() {
   ws.onopen = () => { ui.liveOpen = true; setLiveState("open"); };
   ws.onmessage = (ev) => {
     if (typeof ev.data === "string") onLiveText(JSON.parse(ev.data));
-    else if (ui.pendingMeta) { showFrame(ui.pendingMeta, ev.data); ui.pendingMeta = null; }
+    else if (ui.pendingMeta) {
+      showFrame(ui.pendingMeta, ev.data);
+      // Taken: the server sends the next picture only now, so none queue up ahead of an arm state.
+      if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ ack: ui.pendingMeta.frame_id }));
+      ui.pendingMeta = null;
+    }
   };
   ws.onclose = () => {
     ui.live = null;
