@@ -25,6 +25,7 @@ from services.common.config import load_settings
 from services.common.paths import shipped
 from services.integration.bench import profile_env
 from services.integration.cycle_budget import budget_table, chained_summary, pick_budgets
+from services.integration.result_parts import profile_label
 from services.integration.tables import machine, write_section
 from services.motion.description import read_description
 from services.motion.settings import MotionSettings
@@ -77,7 +78,7 @@ def main() -> int:
         "",
         f"`python bench/cycle.py --demos {args.demos} --profile {args.profile}`: `harvest demo` {args.demos} times "
         f"({DEMO_TARGETS} berries asked for each), the shipped configs (speed fraction {motion.speed_fraction:g} of "
-        f"the arm's joint speeds), twin error profile `{profile.name}` (sha256 `{profile.sha256[:12]}`). "
+        f"the arm's joint speeds), twin error profile {profile_label(profile)}. "
         f"{len(picks)} picked berries, {chained.n} of them chained (the arm starting at the discard pose where the "
         f"pick before it released). {wall:.0f} s wall. Machine: {machine()}; load average {load0:.1f} at the start, "
         f"{os.getloadavg()[0]:.1f} at the end.",

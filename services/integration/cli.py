@@ -11,6 +11,7 @@ import os
 import sys
 from pathlib import Path
 
+from services.integration.result_parts import profile_label
 from services.orchestrator.cli import common_args, orchestrator_settings
 
 
@@ -73,7 +74,7 @@ def cmd_bench(args) -> int:
 def _cell_notes(settings, error_profile, cell_file: str) -> list[str]:
     """How a benchmark's cell ran, as sentences: the twin's error profile, the cell's overrides,
     where a trial after a pick starts."""
-    notes = [f"Twin error profile `{error_profile.name}` (sha256 `{error_profile.sha256[:12]}`)."]
+    notes = [f"Twin error profile {profile_label(error_profile)}."]
     if cell_file and settings.bench.cell_env:
         overrides = " ".join(f"{k}={v}" for k, v in settings.bench.cell_env.items())
         notes.append(f"The cell ran with `{overrides}` (bench.cell_env).")
@@ -178,7 +179,7 @@ def _bench_sweep(args, settings, spec: str, cell_file: str, profile, sequence: s
     chart = sweep_chart(results_dir() / f"{name}.png", args.sweep, param.unit, param.value, points)
     command = (f"harvest bench --grid {args.grid} --trials {args.trials} --profile {args.profile} --sweep {args.sweep}"
                + (" --open-loop" if args.open_loop else ""))
-    note = f"Profile `{profile.name}` (sha256 `{profile.sha256[:12]}`); {param.name} from: {param.source}."
+    note = f"Profile {profile_label(profile)}; {param.name} from: {param.source}."
     link = Path(os.path.relpath(chart, benchmarks_file().parent))  # the PNG as BENCHMARKS.md sees it
     md = sweep_markdown(args.sweep, param.unit, param.value, points, link, machine(), command, note)
     print(md)

@@ -26,11 +26,12 @@ from typing import Iterable, Mapping, Sequence
 
 from scipy.stats import binomtest
 
+# NOT_PERFORMED: a sub-task the cell did not perform (no means to: re-centre without an in-palm
+# camera), stored as this value in the run records so that "not performed" and "not reached"
+# (None) stay apart. Defined with the sequence, whose optional steps complete with it.
+from services.orchestrator.chain import NOT_PERFORMED
+
 COMPLETE, PARTIAL, UNSATISFACTORY = 2, 1, 0
-#: A sub-task the cell did not perform (no means to: re-centre without an in-palm camera). Stored
-#: as this value in the run records so that "not performed" and "not reached" (None) stay apart.
-#: Defined with the sequence, whose optional steps complete with it.
-from services.orchestrator.chain import NOT_PERFORMED  # noqa: E402
 #: Every score a sub-task may carry; None is "not reached".
 SCORES = (NOT_PERFORMED, UNSATISFACTORY, PARTIAL, COMPLETE)
 #: Shown in every table, chart and the console for a sub-task not performed.
