@@ -24,5 +24,6 @@ def test_a_short_flower_bench_attempts_and_cuts_every_flower(tmp_path):
     assert "Flower research's own figures" in out and "Table 8.1" not in out.split("Flower research")[0]
     cut = re.search(r"cut Complete or Partial in (\d+)/(\d+) attempted flowers; 1 trials", out)
     assert cut, out[-2000:]
-    assert cut.group(1) == cut.group(2) == "1"  # the ideal twin: the marigold is attempted and cut
+    # The ideal twin: the marigold is attempted and cut (on failure, the bench's own report says why).
+    assert cut.group(1) == cut.group(2) == "1", out[-3000:]
     assert not (tmp_path / "results").exists()  # --no-write
