@@ -99,12 +99,12 @@ def in_the_real_cell(demos: int, data_dir: str) -> list[float]:
     """``harvest demo`` ``demos`` times (the twin and every service as processes over loopback
     Zenoh, the demo bush's four berries) and the overhead of each pick from the run records: wall
     time minus the arm motion, gripper and planning time the peers report
-    (:func:`services.orchestrator.report.pick_overheads_ms`)."""
+    (:func:`services.orchestrator.overheads.pick_overheads_ms`)."""
     import io
 
     from services.integration.demo import run_demo
     from services.orchestrator.records import RunStore
-    from services.orchestrator.report import pick_overhead_breakdown
+    from services.orchestrator.overheads import pick_overhead_breakdown
 
     out = []
     for _ in range(demos):

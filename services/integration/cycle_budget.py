@@ -2,7 +2,7 @@
 
 Read from a run's records: for every picked target, each step's wall time split into what the
 peers report spending in it (the arm's motion, the planning, the board's own time: see
-:func:`services.orchestrator.report.step_peer_time`) and the rest (the bus, the confirmation
+:func:`services.orchestrator.overheads.step_peer_time`) and the rest (the bus, the confirmation
 reads the arm's replies cost beyond the motion, the orchestrator's sequencing). Beside it the
 physical bound of what was done:
 
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.orchestrator.records import RunStore
-from services.orchestrator.report import BOARD_STEPS, picked_attempts, step_peer_time
+from services.orchestrator.overheads import BOARD_STEPS, picked_attempts, step_peer_time
 
 
 def path_bound_s(waypoints_rad, max_speed_rad_s, speed_fraction: float) -> float:

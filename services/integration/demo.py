@@ -86,8 +86,9 @@ def run_demo(*, crop: str = "blackberry", max_targets: int = 3, cell_file: Path 
 
     from schemas import RunEvent
     from services.common.bus import Bus
+    from services.orchestrator.overheads import pick_overhead_breakdown
     from services.orchestrator.records import RunStore
-    from services.orchestrator.report import build_report, pick_overhead_breakdown
+    from services.orchestrator.report import build_report
 
     data = Path(data_dir or os.environ.get("HARVEST_DATA_DIR") or "data").resolve()
     log_dir = data / "logs" / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"

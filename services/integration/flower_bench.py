@@ -48,7 +48,7 @@ FLOWER_RUNNER = "services.integration.flower_bench:make_flower_trial_runner"
 SECTION = "flowers"
 SECTION_TITLE = "## Flower benchmark"
 #: The cause of the overhead per flower pick, as profiled step by step (the table the section
-#: prints above it from the same run's records; services.orchestrator.report.pick_overhead_breakdown).
+#: prints above it from the same run's records; services.orchestrator.overheads.pick_overhead_breakdown).
 OVERHEAD_NOTE = (
     "Where it goes: the orchestrator's own part (the cutter steps' geometry, the sides of the stem, the record "
     "and events) is a few milliseconds a pick; the rest lies inside the queries, beyond the time the peers "
@@ -283,7 +283,7 @@ def pick_overhead_markdown(store, run_ids: Sequence[str]) -> str:
     goes step by step (a Markdown paragraph and table)."""
     import statistics
 
-    from services.orchestrator.report import pick_overhead_breakdown
+    from services.orchestrator.overheads import pick_overhead_breakdown
 
     picks, steps_of_picks = [], []
     for rid in run_ids:

@@ -139,6 +139,20 @@ def _located_views(spec: BoardSpec, robot, images, qs, K, dist):
     return flanges, boards, rms, views
 
 
+def _profile_arm_error(args):
+    """``--profile``'s arm error model (the twin's :class:`~services.twin.errors.ArmError`, seeded by
+    ``--seed``) in place of ``--arm-error-mm``; None without a profile, 2 (printed) for a bad one."""
+    if not getattr(args, "profile", None):
+        return None
+    from services.twin.errors import ArmError, ProfileError, load_profile
+
+    try:
+        return ArmError(load_profile(args.profile), seed=args.seed)
+    except ProfileError as exc:
+        print(f"harvest calibrate hand-eye: --profile: {exc}", file=sys.stderr)
+        return 2
+
+
 def run_hand_eye(args) -> int:
     from services.motion import load_robot
 
@@ -172,14 +186,18 @@ def run_hand_eye(args) -> int:
         dist = np.asarray(intrinsics.distortion) if intrinsics is not None and intrinsics.distortion else None
         X_true = T_base_camera if mode == "eye_to_hand" else camera_on_flange()
         Y_true = board_on_flange(spec) if mode == "eye_to_hand" else board_on_table(spec)
+        arm = _profile_arm_error(args)
+        if isinstance(arm, int):
+            return arm
         arm_views = sample_arm_views(robot, spec, K_twin, size, mode, X_true, Y_true, args.views, rng,
                                      min_distance_m=EYE_TO_HAND_MIN_DISTANCE_M if mode == "eye_to_hand"
                                      else EYE_IN_HAND_MIN_DISTANCE_M,
-                                     arm_error_m=args.arm_error_mm / 1000.0, arm_error_rad=ARM_ROTATION_ERROR_RAD)
+                                     arm_error_m=args.arm_error_mm / 1000.0, arm_error_rad=ARM_ROTATION_ERROR_RAD,
+                                     arm=arm)
         images = render_views(spec, K_twin, size, arm_views, rng)
         qs = [v.q for v in arm_views]
         truth = X_true
-        source = "twin"
+        source = "twin" if arm is None else f"twin:{args.profile}"
         if intrinsics is None:
             intrinsics = _intrinsics_model(K_twin, size)
     else:

@@ -241,6 +241,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--arm-error-mm", type=float, default=0.5,
                    help="twin: standard deviation of the arm's true pose about its FK (mm; MyCobot repeatability)")
+    p.add_argument("--profile", metavar="NAME|FILE",
+                   help="twin: the arm error of a twin error profile (e.g. field) instead of --arm-error-mm")
     p.add_argument("--method", default="park", choices=["tsai", "park", "horaud", "andreff", "daniilidis", "shah", "li"],
                    help="AX = XB solver (calibrateHandEye) or, shah/li, AX = ZB (calibrateRobotWorldHandEye)")
     p.add_argument("-o", "--output", type=Path, help="calibration file (default deploy/calibration/<camera>-hand-eye.yaml)")

@@ -1,8 +1,7 @@
 """``harvest twin``: the simulated bench as one process on the bus.
 
-* answers FrameRequest queries on ``harvest/<robot>/twin/camera/<cam>`` for every scene camera
-  (the vision service's ``sim`` camera driver asks here) with a CameraFrame, ``T_base_camera``
-  set; the in-palm camera renders from the arm's *true* tool pose;
+* answers FrameRequest queries on ``harvest/<robot>/twin/camera/<cam>`` (the vision service's
+  ``sim`` camera asks here) with a CameraFrame; the in-palm camera renders from the true tool pose;
 * hosts the arm simulator behind its MyCobot pseudo-terminal and the gripper board twin behind
   its gripper-protocol pseudo-terminal, with stable symlinks in ``run_dir`` for the motion and
   gripper services to open (:mod:`services.twin.hosting`, which also builds the starting bench);
@@ -24,15 +23,12 @@ import numpy as np
 from schemas import CameraFrame, ErrorReply, FrameRequest
 from schemas.twin import BoardControl, SceneControl, SceneReply, TruthRequest, TwinTruth
 from services.twin.devices import ArmTruthSource, BoardTruthSource, HostedTruth
-from services.twin.hosting import arm_error_for
 from services.twin.scene_control import render_job, scene_reply, scene_to_load
 from services.twin.settings import TwinSettings
 from services.twin.stepping import run_steady, step_world
 from services.twin.world import TwinWorld
 
 log = logging.getLogger("harvest.twin")
-
-__all__ = ["ArmTruthSource", "BoardTruthSource", "TwinService", "arm_error_for", "run"]
 
 
 class TwinService:
@@ -47,9 +43,7 @@ class TwinService:
                  discard_tool: np.ndarray | None = None, clock: Callable[[], float] = time.monotonic):
         self.bus, self.settings, self.world = bus, settings, world
         self.devices = HostedTruth(fk, arm, board, board_server, None if home_q is None else np.asarray(home_q, float))
-        self.ports = dict(ports or {})
-        self.discard_tool = discard_tool
-        self.clock = clock
+        self.ports, self.discard_tool, self.clock = dict(ports or {}), discard_tool, clock
         self._lock = threading.Lock()
         self._seq = itertools.count(1)  # atomic under the GIL: handlers run in several threads
         self._stop = threading.Event()
@@ -144,8 +138,7 @@ def run(settings: TwinSettings, scene_override: str | None = None, seed_override
                           board_server=dev.board_server, home_q=bench.robot.home, ports=dev.ports,
                           discard_tool=bench.discard_tool)
         svc.flower_cutting = bench.flower_cutting(dev)
-        svc.start()
-        svc.start_physics()
+        svc.start().start_physics()
         log.info("twin up: scene %s (seed %d), cameras %s, ports %s", bench.scene.name, bench.seed,
                  [c.id for c in bench.scene.cameras], dev.ports)
         return Wired(close=svc.close)

@@ -1,20 +1,15 @@
-"""The vision service: cameras in, detections out.
+"""The vision service: cameras in, detections out (wiring only).
 
-For each streaming camera a loop grabs a frame, runs :func:`detect_frame` and publishes the
-DetectionSet on ``detections(cam)``; it keeps the latest frame for ``frame_latest(cam)`` queries
-and publishes frames, throttled, on ``rgbd(cam)``. Every camera (the in-palm one included, which
-is only read on demand) answers ``detect_query(cam)``: grab now, at the requested pose, detect,
-publish and reply. Each camera's frames go through its own detector where the settings give it one
-(``camera_models``: the in-palm camera's close-up model), else the service's. Cameras and
-detectors come in from outside, so tests run this on the fake bus.
-Wiring only: detection is :func:`services.vision.pipeline.detect_frame`, failures are counted in
-:mod:`services.vision.failures`, debug frames throttled and sent by :mod:`services.vision.debug_frames`,
-the detector and segmenter built by :mod:`services.vision.factory`.
+Each streaming camera's loop grabs a frame, detects (:func:`services.vision.pipeline.detect_frame`)
+and publishes the DetectionSet on ``detections(cam)``, keeping the latest frame for
+``frame_latest(cam)`` and sending frames, throttled, on ``rgbd(cam)`` (:mod:`.debug_frames`).
+Every camera, the on-demand in-palm one too, answers ``detect_query(cam)``: grab now, at the
+requested pose, detect, publish, reply. A camera uses its own detector where ``camera_models``
+gives one (:mod:`.factory`); failures are counted in :mod:`.failures`.
 """
 
 from __future__ import annotations
 
-import logging
 import threading
 import time
 
@@ -27,17 +22,12 @@ from services.vision.camera import Camera, CameraError, open_camera
 from services.vision.debug_frames import DebugFrames, reencode
 from services.vision.detector import BadFrameError
 from services.vision.factory import build_camera_detectors, build_detector, build_segmenter
-from services.vision.failures import LOG_EVERY_FAILURES, CameraFailures
+from services.vision.failures import CameraFailures
 from services.vision.pipeline import CameraDetector, Detector, Segmenter, StepOptions, detect_frame
 from services.vision.schedule import run_paced
 from services.vision.settings import VisionSettings
 
-log = logging.getLogger(__name__)
-
 SERVICE = "vision"
-
-__all__ = ["LOG_EVERY_FAILURES", "SERVICE", "VisionService", "build_camera_detectors", "build_detector",
-           "build_segmenter", "run"]
 
 
 class VisionService:
@@ -48,9 +38,7 @@ class VisionService:
                  cameras: dict[str, Camera], model_name: str = "", class_names: dict[int, str] | None = None,
                  camera_detectors: dict[str, CameraDetector] | None = None):
         self.bus, self.settings, self.detector, self.segmenter = bus, settings, detector, segmenter
-        self.cameras = cameras
-        self.model_name = model_name
-        self.class_names = class_names or {}
+        self.cameras, self.model_name, self.class_names = cameras, model_name, class_names or {}
         default = CameraDetector(detector, segmenter, model_name, self.class_names)
         self.detectors = {cid: (camera_detectors or {}).get(cid, default) for cid in cameras}
         self.opts = StepOptions(settings.mask_encoding, settings.depth_encoding, settings.depth_margin_px, SERVICE)
@@ -89,17 +77,26 @@ class VisionService:
 
     def step(self, camera_id: str, T_base_camera: np.ndarray | None = None) -> DetectionSet | None:
         """Grab one frame from ``camera_id`` and process it; None (counted, logged) on a camera error."""
+        out = self._grab_and_process(camera_id, T_base_camera, streaming=True)
+        return out if isinstance(out, DetectionSet) else None
+
+    def _grab_and_process(self, camera_id: str, T: np.ndarray | None, streaming: bool) -> DetectionSet | ErrorReply:
+        """Grab at ``T`` (4x4, m) and process. A camera error or a frame the detector cannot take is
+        counted, logged and returned as an ErrorReply; a query's reply reports its capture time."""
+        t0 = time.perf_counter()
         try:
-            frame = self.cameras[camera_id].grab(T_base_camera)
+            frame = self.cameras[camera_id].grab(T)
         except CameraError as exc:
-            self.failures.grab_failed(camera_id, exc)
-            return None
-        self.failures.grabbed(camera_id)
+            self.failures.grab_failed(camera_id, exc, streaming=streaming)
+            return ErrorReply(code="internal", message=str(exc)[:4000])
+        grab_ms = None if streaming else (time.perf_counter() - t0) * 1e3
+        if streaming:
+            self.failures.grabbed(camera_id)
         try:
-            return self.process(camera_id, frame)
-        except BadFrameError as exc:  # a frame the detector cannot take: counted, logged, dropped
-            self.failures.frame_refused(camera_id, frame.frame_id, exc)
-            return None
+            return self.process(camera_id, frame, grab_ms)
+        except BadFrameError as exc:  # dropped, never fatal
+            self.failures.frame_refused(camera_id, frame.frame_id, exc, streaming=streaming)
+            return ErrorReply(code="bad_request", message=str(exc)[:4000])
 
     def close(self) -> None:
         """Stop the debug-frame thread (the cameras belong to the caller)."""
@@ -117,22 +114,12 @@ class VisionService:
         if req.camera_id != camera_id:
             return ErrorReply(code="bad_request", message=f"request names camera {req.camera_id}, key is {camera_id}")
         T = None if req.T_base_camera is None else np.asarray(req.T_base_camera, np.float64)
-        t0 = time.perf_counter()
-        try:
-            frame = self.cameras[camera_id].grab(T)
-        except CameraError as exc:
-            self.failures.grab_failed(camera_id, exc, streaming=False)
-            return ErrorReply(code="internal", message=str(exc)[:4000])
-        grab_ms = (time.perf_counter() - t0) * 1e3  # the capture asked for: the reply reports it
-        try:
-            return self.process(camera_id, frame, grab_ms)
-        except BadFrameError as exc:  # counted and logged as in step()
-            self.failures.frame_refused(camera_id, frame.frame_id, exc, streaming=False)
-            return ErrorReply(code="bad_request", message=str(exc)[:4000])
+        return self._grab_and_process(camera_id, T, streaming=False)
 
     # -- loop ----------------------------------------------------------------------------------
     def stream_ids(self) -> list[str]:
-        return [cid for cid in self.cameras if not self.cam_settings.get(cid) or not self.cam_settings[cid].on_demand]
+        """The cameras with a streaming loop: all but the on-demand ones."""
+        return [cid for cid in self.cameras if not getattr(self.cam_settings.get(cid), "on_demand", False)]
 
     def run_camera(self, camera_id: str, stop: threading.Event) -> None:
         run_paced(lambda: self.step(camera_id), self.settings.max_rate_hz, self.settings.camera_retry_s, stop)
@@ -151,10 +138,9 @@ def run(settings: VisionSettings) -> int:
         svc = VisionService(rt.bus, settings, detector, segmenter, cameras, detector.info.name, detector.info.names,
                             per_camera)
 
-        def close() -> None:
-            svc.close()
-            for cam in cameras.values():
-                cam.close()
+        def close() -> None:  # the service's thread first, then the cameras it reads
+            for closeable in (svc, *cameras.values()):
+                closeable.close()
 
         workers = {f"camera:{cid}": lambda stop, c=cid: svc.run_camera(c, stop) for cid in svc.stream_ids()}
         return Wired(close=close, workers=workers)

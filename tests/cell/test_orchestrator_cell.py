@@ -11,7 +11,7 @@ import pytest
 from services.integration.bench import trial_timing_line
 from services.common.cell import CellProcesses
 from services.orchestrator.records import RunStore
-from services.orchestrator.report import pick_overhead_breakdown, pick_overheads_ms
+from services.orchestrator.overheads import pick_overhead_breakdown, pick_overheads_ms
 
 ROOT = Path(__file__).resolve().parents[2]
 
