@@ -6,7 +6,7 @@ Two transports side by side in one process: the in-memory FakeBus (through the r
 real Zenoh over a loopback router; then the real cell (``harvest demo``), where the peers' own
 reported motion, gripper and planning times are subtracted. Budget: median <= 100 ms per pick.
 
-Run: ``python bench/orchestrator.py [--picks 200] [--cell-demos 2]``.
+Run: ``python bench/orchestrator.py [--picks 200] [--cell-demos 2] [--flower-demos 3] [--profile-demos 1]``.
 """
 
 from __future__ import annotations
@@ -103,8 +103,9 @@ def in_the_real_cell(demos: int, data_dir: str) -> list[float]:
     import io
 
     from services.integration.demo import run_demo
-    from services.orchestrator.records import RunStore
+    from services.integration.flower_bench import later_pick_overheads_ms
     from services.orchestrator.overheads import pick_overhead_breakdown
+    from services.orchestrator.records import RunStore
 
     out = []
     for _ in range(demos):
@@ -115,9 +116,35 @@ def in_the_real_cell(demos: int, data_dir: str) -> list[float]:
     try:
         for run in store.runs(kind="run"):
             out += pick_overhead_breakdown(store, run.run_id)
+            LATER_PICKS_MS.extend(later_pick_overheads_ms(store, run.run_id))
     finally:
         store.close()
     return out
+
+
+#: The real cell's picks after their run's first (services.integration.flower_bench.later_pick_overheads_ms).
+LATER_PICKS_MS: list[float] = []
+
+
+def flower_picks(demos: int, data_dir: str, crop: str = "marigold") -> str:
+    """``harvest demo --crop <crop>`` ``demos`` times and the overhead per flower pick
+    (:func:`services.integration.flower_bench.pick_overhead_markdown`: wall time minus arm motion,
+    the board's cut and release, and planning)."""
+    import io
+
+    from services.integration.demo import run_demo
+    from services.integration.flower_bench import pick_overhead_markdown
+    from services.orchestrator.records import RunStore
+
+    for _ in range(demos):
+        text = io.StringIO()
+        if run_demo(crop=crop, max_targets=3, data_dir=Path(data_dir), out=text) != 0:
+            raise RuntimeError(f"harvest demo --crop {crop} failed:\n" + text.getvalue()[-2000:])
+    store = RunStore(data_dir)
+    try:
+        return pick_overhead_markdown(store, [r.run_id for r in store.runs(kind="run")])
+    finally:
+        store.close()
 
 
 def main() -> int:
@@ -125,8 +152,13 @@ def main() -> int:
     ap.add_argument("--picks", type=int, default=200)
     ap.add_argument("--cell-demos", type=int, default=2,
                     help="harvest demo runs (4 picks each) for the real-cell figure; 0 skips it")
+    ap.add_argument("--flower-demos", type=int, default=3,
+                    help="harvest demo --crop marigold runs for the flower figure (issue 19); 0 skips it")
+    ap.add_argument("--profile-demos", type=int, default=1,
+                    help="instrumented harvest demo runs for the step breakdown (services/integration/query_profile.py); 0 skips")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
+    load_start = os.getloadavg()[0]
     rows = []
     perception: list[float] = []
     with tempfile.TemporaryDirectory() as d1, tempfile.TemporaryDirectory() as d2, \
@@ -146,6 +178,18 @@ def main() -> int:
             for label, ms in series:
                 rows.append((label, statistics.median(ms), percentile(ms, 0.95), len(ms)))
                 print(f"{label}: median {rows[-1][1]:.2f} ms, p95 {rows[-1][2]:.2f} ms, n {rows[-1][3]}")
+    load_cell = os.getloadavg()[0]
+    flowers = ""
+    if args.flower_demos > 0:
+        with tempfile.TemporaryDirectory() as d4:
+            flowers = flower_picks(args.flower_demos, d4)
+        print(flowers)
+    breakdown = None
+    if args.profile_demos > 0:
+        from services.integration import query_profile
+
+        breakdown = query_profile.run(args.profile_demos)
+        print(query_profile.markdown(breakdown))
     waits = sum(MOTION_WAIT_S.values()) + INFLATE_WAIT_S
     md = [
         "## Orchestrator overhead per pick",
@@ -154,7 +198,8 @@ def main() -> int:
         "ingestion, inflate, detach, discard and release (ten plan/execute/gripper queries), every step "
         "appended to SQLite (WAL) and published as a RunEvent. Overhead = wall time minus the peers' "
         f"simulated motion and inflation waits ({1000 * waits:.0f} ms per pick). Budget: median <= "
-        f"{BUDGET_MS:.0f} ms. `python bench/orchestrator.py --picks {args.picks} --cell-demos {args.cell_demos}`.",
+        f"{BUDGET_MS:.0f} ms. `python bench/orchestrator.py --picks {args.picks} --cell-demos {args.cell_demos} "
+        f"--flower-demos {args.flower_demos} --profile-demos {args.profile_demos}`.",
         "",
         "The real cell: `harvest demo` (twin, vision, pose, motion, gripper and orchestrator as separate "
         "processes on a loopback router; the MyCobot and board protocols over pseudo-terminals): each "
@@ -163,18 +208,43 @@ def main() -> int:
         "and detection that vision reports for the re-centre (its median beside the table). What remains is the "
         "orchestrator's sequencing, guards, SQLite records and events, the bus round trips, and the "
         "services' own checks around each command (e.g. the joint read before an execution); the "
-        "orchestrator's own part is the pick's wall time minus all the time it spent waiting on queries.",
+        "orchestrator's own part is the pick's wall time minus all the time it spent waiting on queries. "
+        "A plan's reported planning time is the planner's alone: a read of the arm for its start counts "
+        "as overhead (before 2026-12-17 it was inside `planning_ms`, about one angle read per plan).",
         "",
         "| transport | median ms | p95 ms | n | within budget |",
         "|---|---|---|---|---|",
     ]
     for name, med, p95, n in rows:
         md.append(f"| {name} | {med:.2f} | {p95:.2f} | {n} | {'yes' if med <= BUDGET_MS else 'NO'} |")
+    if LATER_PICKS_MS:
+        md += ["", f"The real cell's picks after their run's first (a run started with the cell waits in its first "
+                   f"select for the pose service's first frame; no later pick does): median "
+                   f"{statistics.median(LATER_PICKS_MS):.2f} ms, p95 {percentile(LATER_PICKS_MS, 0.95):.2f} ms, "
+                   f"n {len(LATER_PICKS_MS)}."]
     if perception:
         md += ["", f"In-palm camera capture and detection per real-cell pick (vision's reported time, not in the "
                    f"overhead): median {statistics.median(perception):.1f} ms, p95 {percentile(perception, 0.95):.1f} "
                    f"ms, n {len(perception)}."]
-    md += ["", f"Machine: {machine()}; load average {os.getloadavg()[0]:.1f} at the end. {time.strftime('%Y-%m-%d')}."]
+    md += ["", "Where the time goes (the step table below) and what was cut on 2026-12-17: a plan starts from the "
+               "reading that confirmed the last motion's arrival (or a newer one, with no frame sent to the arm since "
+               "and at most two joint-state periods old) instead of reading the arm again, one angle read fewer per "
+               "motion step (`bench/arm_link.py`: 4.37 ms median over the twin's modelled line), which until then "
+               "was counted inside `planning_ms`; the detach's camera check runs in a worker kept between checks "
+               "instead of a thread started for it (a thread start waits until the new thread has run, "
+               "milliseconds on a loaded machine); a targets query refused for want of a first frame is asked "
+               "again after one frame period instead of 0.1 s (the first pick of a run). Not cut: the execute's "
+               "own read of the arm (the start-position interlock takes only a reading begun after the execute "
+               "request arrived, so an arm moved between plan and execute is refused), the bus round trips "
+               "through the router, and each call's hand-over to a query thread (which lets an abort abandon "
+               "a call in flight)."]
+    if flowers:
+        md += ["", f"### Flowers: `harvest demo --crop marigold`, {args.flower_demos} run(s)", "", flowers]
+    if breakdown is not None:
+        md += ["", "### Where the real cell's overhead goes, step by step", "", query_profile.LEGEND.format(
+            demos=args.profile_demos, picks=breakdown["picks"]), "", query_profile.markdown(breakdown)]
+    md += ["", f"Machine: {machine()}; load average {load_start:.1f} at the start, {load_cell:.1f} after the real "
+               f"cell's runs, {os.getloadavg()[0]:.1f} at the end. {time.strftime('%Y-%m-%d')}."]
     if not args.no_write:
         print(f"wrote {write_section('orchestrator', chr(10).join(md))}")
     return 0 if all(r[1] <= BUDGET_MS for r in rows) else 1

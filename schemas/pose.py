@@ -7,7 +7,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from schemas.base import Header, Message, Transform, Vec3, ndarray, register
+from schemas.base import MAX_STAMP_NS, Header, Message, Transform, Vec3, ndarray, register
 
 
 @register("harvest.PointCloud", 1)
@@ -63,6 +63,9 @@ class TargetSet(Message):
     camera_id: str = ""
     targets: list[TargetPose] = Field(default_factory=list, max_length=1000)
     timings_ms: dict[str, float] = Field(default_factory=dict)
+    #: When the image these targets come from was captured (ns, wall clock; its DetectionSet's
+    #: ``frame_stamp_ns``); 0 unknown. The header's stamp is when the targets were estimated.
+    frame_stamp_ns: int = Field(0, ge=0, le=MAX_STAMP_NS)
 
 
 @register("harvest.TargetsRequest", 1)

@@ -7,7 +7,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
-from schemas.base import Header, Message, NDArray, Transform, ndarray, register
+from schemas.base import MAX_STAMP_NS, Header, Message, NDArray, Transform, ndarray, register
 from schemas.camera import CameraIntrinsics, ImagePlane
 from schemas.limits import limits_from
 
@@ -133,6 +133,9 @@ class DetectionSet(Message):
     detections: list[Detection] = Field(default_factory=list, max_length=1000)
     model_name: str = ""
     timings_ms: dict[str, float] = Field(default_factory=dict)
+    #: When the frame's image was captured (ns, wall clock: its CameraFrame's stamp); 0 unknown.
+    #: The header's stamp is when the detections were made, up to a pipeline latency later.
+    frame_stamp_ns: int = Field(0, ge=0, le=MAX_STAMP_NS)
 
     @model_validator(mode="after")
     def _bounded(self, info: ValidationInfo) -> "DetectionSet":

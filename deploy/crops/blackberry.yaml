@@ -52,6 +52,12 @@ harvest:                    # the orchestrator's sequence for this crop (service
   grab_partial_kpa: 10.0
   recentre_tolerance_m: 0.002
   recentre_max_m: 0.03
+  # The re-centre looks again after each correction (a visual servo); it stops once the berry is
+  # within recentre_tolerance_m, when a correction did not shrink the offset, or after this many
+  # corrections (a count). An arm that makes the whole correction needs one and a second look
+  # confirms it; three leave an eighth of the first offset for an arm that made only half of each
+  # short move. Chosen, not measured; each one costs a short line motion and a palm frame.
+  recentre_max_corrections: 3
   same_target_radius_m: 0.015
   # Approach within the gripper's tolerance: the soft tube seats a berry whose axis is up to 25
   # degrees off the tube's as Complete (45 as Partial): the twin's gripper model

@@ -49,7 +49,9 @@ class HarvestSequence(BaseModel):
     ends at ``grab_partial_kpa`` (kPa) or more but below ``inflate_kpa`` minus
     ``pressure_tolerance_kpa`` (kPa) is Partial. ``recentre_tolerance_m`` (m): a palm-camera
     correction smaller than this needs no motion; larger than ``recentre_max_m`` (m) it is not
-    trusted. ``same_target_radius_m`` (m): a new detection this close to an attempted target is
+    trusted. ``recentre_max_corrections`` (corrections, a count): the re-centre looks again after
+    each correction and gives up once this many have not brought the berry within
+    ``recentre_tolerance_m``. ``same_target_radius_m`` (m): a new detection this close to an attempted target is
     the same item. ``cut``: a flower's end-effector action (required for flowers).
     ``approach_cone_rad`` (rad): when no approach along the item's axis plans, the motion service
     may end the approach with the tool axis tilted up to this angle from it (the gripper's
@@ -69,6 +71,7 @@ class HarvestSequence(BaseModel):
     pressure_tolerance_kpa: float = Field(1.0, ge=0.0, le=5.0)
     recentre_tolerance_m: float = Field(0.002, ge=0.0, le=0.05)
     recentre_max_m: float = Field(0.03, gt=0.0, le=0.2)
+    recentre_max_corrections: int = Field(3, ge=1, le=10)
     same_target_radius_m: float = Field(0.015, gt=0.0, le=0.2)
     cut: EndEffectorAction | None = None
     approach_cone_rad: float = Field(0.0, ge=0.0, le=1.5707963267948966)

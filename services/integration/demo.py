@@ -118,7 +118,7 @@ def run_demo(*, crop: str = "blackberry", max_targets: int = 3, cell_file: Path 
             except httpx.TransportError:
                 time.sleep(0.2)
                 continue
-            if r.status_code == 503:  # the orchestrator has not yet seen every token
+            if r.status_code == 503:  # not every token seen yet, or a device link still starting
                 time.sleep(0.2)
                 continue
             if r.status_code != 201:

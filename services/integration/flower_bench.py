@@ -277,6 +277,16 @@ def overhead_by_step(steps_of_picks: Sequence[Sequence[dict]]) -> dict[str, tupl
     return {k: (statistics.median(q), statistics.median(o), len(q)) for k, (q, o) in per.items()}
 
 
+def later_pick_overheads_ms(store, run_id: str) -> list[float]:
+    """The overhead (ms) of the picks of a run that were not its first attempt: a run started
+    with the cell waits in its first select for the pose service's first frame (the cell's
+    start-up), which no later pick does."""
+    from services.orchestrator.overheads import pick_overhead_breakdown
+
+    picked = [t for t in store.targets(run_id) if t.outcome == "picked" and t.ended_ns]
+    return [o.total_ms for t, o in zip(picked, pick_overhead_breakdown(store, run_id)) if t.ordinal > 1]
+
+
 def pick_overhead_markdown(store, run_ids: Sequence[str]) -> str:
     """The overhead per picked flower over the runs ``run_ids``: its median and p95 (ms, wall time
     minus arm motion, board actions and planning), the orchestrator's own part, and where the rest
@@ -299,13 +309,25 @@ def pick_overhead_markdown(store, run_ids: Sequence[str]) -> str:
     lines = [f"Overhead per flower pick (wall time from the target query to the release, minus the arm motion, the "
              f"board's cut and release and the planning the peers report): median {statistics.median(total):.0f} ms, "
              f"p95 {p95:.0f} ms, n = {len(total)} picks; the orchestrator's own part (outside its queries) median "
-             f"{statistics.median(own):.0f} ms. By step (medians over the picks; a retried attempt's steps "
-             "count under the retry):", "",
+             f"{statistics.median(own):.0f} ms.{later_picks_sentence(store, run_ids)} By step (medians over the "
+             "picks; a retried attempt's steps count under the retry):", "",
              "| step | in its queries beyond the peers' reported time, ms | orchestrator's own, ms | n |",
              "|---|---|---|---|"]
     for name, (in_q, mine, n) in overhead_by_step(steps_of_picks).items():
         lines.append(f"| {name} | {in_q:.0f} | {mine:.0f} | {n} |")
     return "\n".join(lines)
+
+
+def later_picks_sentence(store, run_ids: Sequence[str]) -> str:
+    """" Picks after a run's first: median ... ms, n = ..." (:func:`later_pick_overheads_ms`), or ""
+    when every pick was its run's first (one flower per run, as in the grid bench)."""
+    import statistics
+
+    later = [ms for rid in run_ids for ms in later_pick_overheads_ms(store, rid)]
+    if not later:
+        return ""
+    return (f" Picks after their run's first (no wait for the pose service's first frame after the cell "
+            f"started): median {statistics.median(later):.0f} ms, max {max(later):.0f} ms, n = {len(later)}.")
 
 
 def retry_summary(store, run_ids: Sequence[str]) -> str:

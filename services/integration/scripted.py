@@ -17,8 +17,9 @@ from typing import Callable
 
 import numpy as np
 
-from schemas import (ExecuteRequest, ExecuteResult, GripperCommand, GripperResult, Header, PlanRequest, PlanResult,
-                     TargetPose, TargetSet, TargetsRequest)
+from schemas import (CameraIntrinsics, Detection, DetectionSet, ExecuteRequest, ExecuteResult, FrameRequest,
+                     GripperCommand, GripperResult, Header, PlanRequest, PlanResult, TargetPose, TargetSet,
+                     TargetsRequest)
 from schemas import CodecError, ErrorReply, decode, encode
 from services.common.fakebus import FakeBus, FakeNetwork
 
@@ -55,7 +56,9 @@ class Script:
     "plan", "execute", "gripper", or "plan:<kind>"/"execute:<kind>"); ``grab_kpa``: the pressure an
     inflate ends at (kPa); ``gripper_faults``: action -> fault name; ``motion_wait_s``: kind ->
     seconds an execution sleeps; ``inflate_wait_s``: seconds an inflate sleeps; ``hooks``: name ->
-    function called when that query arrives (to kill a service mid-run in a test)."""
+    function called when that query arrives (to kill a service mid-run in a test);
+    ``image_latency_s``: each target set shows the items as they were this long before it was
+    answered (a camera and vision pipeline's latency, s), its image stamped then."""
 
     targets: list[TargetPose] = field(default_factory=list)
     palm_targets: list[TargetPose] | None = None
@@ -69,6 +72,7 @@ class Script:
     inflate_wait_s: float = 0.0
     waypoints: int = 8
     joints: int = 6
+    image_latency_s: float = 0.0
     #: Called as a handler starts: "targets", "plan:<kind>", "execute:<kind>", "gripper:<action>".
     hooks: dict[str, Callable[[], None]] = field(default_factory=dict)
 
@@ -107,6 +111,8 @@ class ScriptedPeers:
         self.inflated = False
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
+        #: (wall clock ns, the items then) each time an execution took items away, oldest first.
+        self._seen_since: list[tuple[int, list[TargetPose]]] = [(0, list(script.targets))]
         pose, motion, gripper = self.buses["pose"], self.buses["motion"], self.buses["gripper"]
         pose.serve(pose.keys.targets_query(camera), TargetsRequest, self._targets)
         if palm_camera:
@@ -136,8 +142,12 @@ class ScriptedPeers:
     def _targets(self, req: TargetsRequest):
         self._record("pose", req)
         self._silent("targets")
+        captured_ns = time.time_ns() - int(self.script.image_latency_s * 1e9)
+        with self._lock:
+            then = [items for t, items in self._seen_since if t <= captured_ns][-1]
+        items = then if self.script.image_latency_s > 0 else self.script.targets
         return TargetSet(header=Header(source="pose", frame_id=f"{req.camera_id}-{next(self._ids)}"),
-                         camera_id=req.camera_id, targets=list(self.script.targets))
+                         camera_id=req.camera_id, targets=list(items), frame_stamp_ns=captured_ns)
 
     def _palm_targets(self, req: TargetsRequest):
         self._record("pose", req)
@@ -179,6 +189,8 @@ class ScriptedPeers:
         # A berry leaves its stem with the detach (the main camera no longer sees it there).
         if kind in ("detach", "discard") and self.script.remove_picked and reached >= total:
             self.script.targets = [t for t in self.script.targets if t.target_id != plan.target_id]
+            with self._lock:
+                self._seen_since.append((time.time_ns(), list(self.script.targets)))
         return ExecuteResult(header=Header(source="motion"), plan_id=req.plan_id, ok=reached >= total,
                              reason="" if reached >= total else "waypoint not confirmed",
                              reached=reached, total=total, q_final=np.zeros(self.script.joints), duration_s=wait)
@@ -200,6 +212,72 @@ class ScriptedPeers:
         jaw = 1.0 if cmd.action == "cut" and not fault else 0.0
         return GripperResult(header=Header(source="gripper"), action=cmd.action, ok=not fault, fault=fault,
                              jaw_position=jaw)
+
+
+#: The scripted palm camera: the in-palm endoscope's image size (pixels, thesis 4.x: ZXCN 471x345)
+#: and a focal length for its 75 deg horizontal field of view (deploy/cameras/palm.yaml).
+PALM_INTRINSICS = CameraIntrinsics(width=471, height=345, fx=306.9, fy=306.9, cx=235.5, cy=172.5)
+
+
+class ScriptedPalmCamera:
+    """A vision peer serving the in-palm camera's detect query, whose view follows the tube.
+
+    The berry's true centre is ``berry_m`` (m, base frame). The tube stands where the executed
+    approach and re-centre plans of ``peers`` put it (their ``T_base_goal``, the grasp pose, with
+    the tool at its pre-grasp point ``item_length_m`` short of it), except that the arm makes only
+    ``gain`` of each re-centre correction across the tube axis (1: exactly; 0.5: half of it, as a
+    compliant or backlashed arm would; -1: the wrong way, as a mirrored camera mount would make
+    it). The camera sits ``setback_m`` (m) behind the tool origin on the tool axis, image axes
+    along tool x and y. Each detect query answers one box of ``width_m`` (m) across around the
+    projected centre, or no detection once ``blind_after`` looks were answered (the berry lost).
+    ``requests`` keeps the queries answered and ``camera_poses`` each one's camera pose."""
+
+    def __init__(self, net: FakeNetwork, peers: "ScriptedPeers", berry_m, *, item_length_m: float = 0.045,
+                 gain: float = 1.0, setback_m: float = 0.04, width_m: float = 0.024, camera: str = "palm",
+                 robot: str = "test", blind_after: int | None = None,
+                 intrinsics: CameraIntrinsics = PALM_INTRINSICS):
+        self.peers, self.berry = peers, np.asarray(berry_m, float)
+        self.item_length_m, self.gain, self.setback_m, self.width_m = item_length_m, gain, setback_m, width_m
+        self.blind_after, self.intrinsics, self.camera = blind_after, intrinsics, camera
+        self.requests: list[FrameRequest] = []
+        self.camera_poses: list[np.ndarray] = []
+        self.bus = FakeBus(net, robot, "vision-palm")
+        self.bus.serve(self.bus.keys.detect_query(camera), FrameRequest, self._detect)
+
+    def tool_goal(self) -> np.ndarray:
+        """The grasp pose the tube truly stands before (4x4, m): the executed approach's, moved by
+        ``gain`` of each executed re-centre correction."""
+        T = last = None
+        for _target, kind, plan_id in list(self.peers.executed_ok):
+            if kind not in ("approach", "recentre"):
+                continue
+            goal = np.asarray(self.peers.plans[plan_id].T_base_goal, float)
+            if kind == "approach" or T is None:
+                T = goal.copy()
+            else:
+                T[:3, 3] += self.gain * (goal[:3, 3] - last[:3, 3])
+            last = goal
+        if T is None:
+            raise ValueError("the palm camera was asked before any approach was executed")
+        return T
+
+    def _detect(self, req: FrameRequest) -> DetectionSet:
+        T_goal = self.tool_goal()
+        T_cam = T_goal.copy()
+        T_cam[:3, 3] = T_goal[:3, 3] - (self.item_length_m + self.setback_m) * T_goal[:3, 2]
+        self.camera_poses.append(T_cam)
+        self.requests.append(req)
+        x, y, z = T_cam[:3, :3].T @ (self.berry - T_cam[:3, 3])
+        k = self.intrinsics
+        dets = []
+        looks = len(self.requests)
+        if z > 0 and (self.blind_after is None or looks <= self.blind_after):
+            u, v, half = k.fx * x / z + k.cx, k.fy * y / z + k.cy, 0.5 * k.fx * self.width_m / z
+            dets.append(Detection(detection_id=f"palm-{looks}", class_id=0, class_name="blackberry", score=0.9,
+                                  box_xyxy=np.array([u - half, v - half, u + half, v + half], np.float32)))
+        return DetectionSet(header=Header(source="vision", frame_id=f"{self.camera}-{looks}"),
+                            camera_id=self.camera, image_width=k.width, image_height=k.height, intrinsics=k,
+                            T_base_camera=T_cam, detections=dets)
 
 
 class NoAnswer(Exception):

@@ -108,6 +108,20 @@ def continuation_refusal(kind: str, target_id: str, approach_plan_id: str, ctx: 
     return ""
 
 
+def settled_reading_holds(reading_at: float, arrived_at: float | None, last_command_at: float, now: float,
+                          max_age_s: float, busy: bool) -> bool:
+    """Whether a plan may start from the arm's newest reading, begun at ``reading_at``, instead of
+    reading the arm again (all times s, monotonic): nothing executes and no e-stop is latched
+    (``busy`` False); the last execution ended with its arrival confirmed by a reading begun at
+    ``arrived_at`` (None: it did not, or none ran since start); no frame that may move the arm
+    went out after that (``last_command_at``); and the reading is at least as new as the
+    confirmation and at most ``max_age_s`` old at ``now``. The arm then stands where its last
+    command put it, as that reading shows. This only seeds the plan: the execute's start check
+    still reads the arm after the execute request arrives (a push in between is refused there)."""
+    return (not busy and arrived_at is not None and last_command_at <= arrived_at <= reading_at
+            and now - reading_at <= max_age_s)
+
+
 def goal_refusal(kind: str, has_goal: bool) -> str:
     """Why a plan request of ``kind`` is malformed ("" when it is not): the kinds in
     :data:`NEEDS_GOAL` need a goal pose."""

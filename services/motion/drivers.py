@@ -238,6 +238,9 @@ class MyCobotDriver:
         #: When (s, monotonic) the read of ``last_reading`` began: its request went out after this,
         #: so the arm was where it says at some moment after it.
         self.last_reading_at: float = -math.inf
+        #: When (s, monotonic) the latest frame that may move the arm went out (a set command:
+        #: joint positions, STOP, power, mode): a reading begun after it shows the arm after it.
+        self.last_command_at: float = -math.inf
         #: Reads answered by another thread's reading begun after they were asked (read_joints ``since``).
         self.shared_reads = 0
         self.stats = {"frames_sent": 0, "replies": 0, "timeouts": 0, "garbage_bytes": 0, "stray_frames": 0,
@@ -428,6 +431,7 @@ class MyCobotDriver:
     def _command_locked(self, frame: bytes, command: int) -> int:
         """Send a set command and return the controller's status byte (1 done); resent (set
         commands are idempotent) until acknowledged. Caller holds ``_io``."""
+        self.last_command_at = time.monotonic()  # before it goes out: a read begun later sees its effect
         if not self.timing.acknowledged:
             self._write(frame)
             return P.ACK_DONE
@@ -509,6 +513,7 @@ class MyCobotDriver:
     def stop(self) -> None:
         """STOP now, without waiting for a request in flight (the next exchange takes its
         acknowledgement, or skips it)."""
+        self.last_command_at = time.monotonic()
         self._write(STOP_FRAME)
         self._stop_unacked = True
 

@@ -70,6 +70,14 @@ class MotionHandlers:
         self._exec_lock = threading.Lock()
         self._fixed_roll_robot = None
         self.counters = new_counters()
+        #: When (s, monotonic) the reading that confirmed the last execution's arrival began (None
+        #: when the last execution did not arrive, or none ran): C.settled_reading_holds.
+        self._arrived_at: float | None = None
+        #: The longest a settled reading seeds a plan (s): two of the joint-state loop's periods at
+        #: rest, so at rest a plan takes the loop's reading rather than one older than the stream shows.
+        self.settled_max_age_s = 2.0 / settings.joint_state_rate_hz
+        #: Plans that started from a settled reading instead of reading the arm.
+        self.plan_starts_shared = 0
 
     # -- what the joint state says ---------------------------------------------------------------
     def state_context(self) -> tuple[str, str]:
@@ -106,9 +114,25 @@ class MotionHandlers:
         return PlanResult(header=Header(source=SERVICE), target_id=req.target_id, kind=req.kind, ok=False,
                           reason=reason, failed_checkpoint=checkpoint, planning_ms=(time.perf_counter() - t0) * 1e3)
 
+    def _settled_reading(self) -> np.ndarray | None:
+        """The arm's newest reading when a plan may start from it without reading the arm again
+        (C.settled_reading_holds), else None."""
+        d = self.driver
+        reading_at = getattr(d, "last_reading_at", -math.inf)  # its time first: the driver sets the reading before it
+        q = getattr(d, "last_reading", None)
+        last_command_at = getattr(d, "last_command_at", math.inf)  # a driver that does not say: never settled
+        if q is None or not C.settled_reading_holds(reading_at, self._arrived_at, last_command_at, time.monotonic(),
+                                                    self.settled_max_age_s, self.executing.is_set() or d.estopped):
+            return None
+        self.plan_starts_shared += 1
+        self.joints.note(q)
+        return np.array(q, dtype=np.float64)
+
     def _plan_start(self, req: PlanRequest, asked_at: float) -> np.ndarray | ErrorReply:
         if req.q_start is None:
-            q0 = self.joints.current(fresh=True, since=asked_at)
+            q0 = self._settled_reading()
+            if q0 is None:
+                q0 = self.joints.current(fresh=True, since=asked_at)
             return q0 if q0 is not None else ErrorReply(
                 code="refused", message="the arm's joints cannot be read; no start for a plan")
         q0 = np.asarray(req.q_start, dtype=np.float64)
@@ -128,11 +152,12 @@ class MotionHandlers:
         return self._fixed_roll_robot
 
     def plan(self, req: PlanRequest) -> PlanResult | ErrorReply:
-        """The answer to a ``plan`` query."""
-        t0, asked_at = time.perf_counter(), time.monotonic()
-        q0 = self._plan_start(req, asked_at)
+        """The answer to a ``plan`` query. Its ``planning_ms`` is the planning's alone: timed from
+        when the start is known, so a read of the arm for it is not counted as planning."""
+        q0 = self._plan_start(req, time.monotonic())
         if isinstance(q0, ErrorReply):
             return q0
+        t0 = time.perf_counter()
         bad = C.goal_refusal(req.kind, req.T_base_goal is not None)
         if bad:
             return ErrorReply(code="bad_request", message=bad)
@@ -207,6 +232,7 @@ class MotionHandlers:
 
     def _run(self, rec: C.PlanRecord, source: str, q_start: np.ndarray | None = None) -> ExecuteResult:
         rec.executed = True  # one try only, whatever happens next
+        self._arrived_at = None  # the arm is about to move: no reading from before counts as settled
         self.counters["executions"] += 1
         self._issuer = source
         self.goal = motion_goal(rec.waypoints)
@@ -224,6 +250,9 @@ class MotionHandlers:
             outcome = execute_path(self.driver, rec.waypoints, self.settings.speed_fraction,
                                    abort=lambda: bool(self._commander_refusal(source)), on_step=on_step,
                                    start_reading=q_start)
+            # Every waypoint confirmed: the last reading (the executor's, begun after its last
+            # command) shows the arm where it was sent.
+            arrived_at = getattr(self.driver, "last_reading_at", None) if outcome.ok else None
         except ArmError as exc:
             log.error("execution of %s failed: %s", rec.plan_id, exc)
             self.target = C.advance_target(self.target, rec, ok=False)
@@ -232,6 +261,7 @@ class MotionHandlers:
         finally:
             self.executing.clear()
             self.goal = None
+        self._arrived_at = arrived_at
         q_final = outcome.q_final if outcome.q_final is not None else self.joints.current(fresh=False)
         self.target = C.advance_target(self.target, rec, outcome.ok)
         if q_final is not None:

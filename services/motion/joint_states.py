@@ -61,6 +61,7 @@ class JointStates:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._wake = threading.Event()
+        self._look_estopped: bool | None = None  # the e-stop state the latest look began with
         self._thread: threading.Thread | None = None
         self._watch = pub.Watch()
         self._seen_reading: object = None  # the driver's last reading the loop has looked at
@@ -87,8 +88,13 @@ class JointStates:
             self._thread.join(timeout=2.0)
 
     def wake(self) -> None:
-        """Look at the arm now (the e-stop latched or cleared): its state goes out at once."""
-        self._wake.set()
+        """Look at the arm now (the e-stop latched or cleared): its state goes out at once. A wake
+        for the e-stop state the look in flight (or the last one) began with is moot, and is
+        dropped: every e-stop message wakes this, repeats of a latched one included, and in the
+        simulated cell a second one during the first look after the latch cost an extra read
+        right behind it, taking the link and the arm's host while the rest window runs."""
+        if self.driver.estopped != self._look_estopped:
+            self._wake.set()
 
     @property
     def moving(self) -> bool:
@@ -145,6 +151,7 @@ class JointStates:
         """One look at the arm: the driver's newest reading while a plan runs, else (the e-stop
         latched: the executor reads no more) a fresh read."""
         executing, estopped = self._executing.is_set(), self.driver.estopped
+        self._look_estopped = estopped  # before the read: a wake for a change after this one counts
         commanded, self._commanded = self._commanded, pub.commanding(executing, estopped)
         if self._commanded:
             begun_s = self.driver.last_reading_at  # its time first, as below

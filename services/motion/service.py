@@ -44,7 +44,6 @@ class MotionService:
         self.joints: JointStates | None = None
         self.estop = EStopLatch(self._engage, self._clear)
 
-    # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
         keys, h = self.bus.keys, self.handlers
         self.joints = h.joints = JointStates(self.bus, self.driver, self.robot, self.settings.joint_state_rate_hz,

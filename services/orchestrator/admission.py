@@ -3,7 +3,8 @@
 This module owns the rules a run request passes before anything is recorded or sent, in the order
 a client can act on them: a crop this orchestrator loaded and a target count within the limit
 (422), no e-stop commanded or latched by any device (409), every required service alive (503),
-every device link up as the devices report it (409), no other run active (409). They are pure
+no device link still starting (503: a start-up, retry), every device link up as the devices
+report it (409), no other run active (409). They are pure
 functions of what the façade knows at that moment, so they can be read and tested apart from the
 bus. It also makes the :class:`~services.orchestrator.models.Run` of an admitted request and
 prunes ended runs from memory (older ones are read back from the store).
@@ -25,9 +26,11 @@ RUN_ID_CHARS = 12
 
 
 def check_admission(request: RunRequest, settings: OrchestratorSettings, *, estop_refusal: str | None,
-                    missing: Iterable[str], links_down: Iterable[str], active: Run | None) -> None:
+                    missing: Iterable[str], links_down: Iterable[str], active: Run | None,
+                    links_starting: Iterable[str] = ()) -> None:
     """Raise :class:`RunRefused` (with the HTTP-like code and the reason) when ``request`` may not
-    start now; return quietly when it may."""
+    start now; return quietly when it may. ``links_starting``: those of ``links_down`` that are
+    down only because their device has not reported its first status yet."""
     crops = settings.crops
     if request.crop not in crops:
         raise RunRefused(f"unknown crop {request.crop!r} (known: {', '.join(sorted(crops))})", 422)
@@ -38,7 +41,9 @@ def check_admission(request: RunRequest, settings: OrchestratorSettings, *, esto
     missing = list(missing)
     if missing:
         raise RunRefused(f"required services not alive: {', '.join(missing)}", 503)
-    links_down = list(links_down)
+    links_down, starting = list(links_down), set(links_starting)
+    if links_down and starting.issuperset(links_down):
+        raise RunRefused(f"device link still starting: {'; '.join(links_down)}; retry in a moment", 503)
     if links_down:
         raise RunRefused(f"device link down: {'; '.join(links_down)}", 409)
     if active is not None:

@@ -29,12 +29,14 @@ ABORT_POLL_S = 0.02
 #: that has just died answers nothing a moment before its token's deletion arrives, and the run
 #: must then abort rather than carry on (e.g. go home through a motion service that is gone).
 NO_REPLY_GRACE_S = 0.1
-#: Pause (s) between target queries the pose service refused (no frame processed yet).
-TARGETS_RETRY_S = 0.1
 #: Pause (s) between target queries that wait for a newer frame: one frame period of the vision
 #: service's rate cap (deploy/config/vision.yaml ``max_rate_hz: 30``), since no new frame can come
 #: sooner; the 0.1 s refusal pause used before left up to two frames unseen on every wait.
 FRAME_POLL_S = 1.0 / 30.0
+#: Pause (s) between target queries the pose service refused (no frame processed yet, as at a run
+#: started with the cell): its first frame can come no sooner than a frame period, and a longer
+#: pause (0.1 s before) only held the first pick up to two frames after that frame was in.
+TARGETS_RETRY_S = FRAME_POLL_S
 #: The reason prefix of a plan query that got no usable answer (as opposed to a refusal).
 PLANNING_FAILED = "planning failed"
 #: Queries in flight at once: one per step, plus a check left running behind it (the detach's

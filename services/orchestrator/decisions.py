@@ -236,3 +236,74 @@ def decide_image_recentre(current_goal: np.ndarray, palm: DetectionSet | None, c
     corrected = goal.copy()
     corrected[:3, 3] += shift
     return RecentreDecision(2, corrected, offset, 2, where)
+
+
+@dataclass(frozen=True)
+class ServoAction:
+    """What the re-centre servo does after its latest look (:func:`next_recentre_action`).
+
+    ``correct``: move to ``goal`` (4x4, base frame, m) and look again. Otherwise the servo stops:
+    ``keep`` is the index of the look whose grasp pose the ingestion goes to (the one that saw the
+    berry nearest the tube axis), ``offset_m`` (m) that look's offset, ``score`` the re-centre's
+    task-based score from it, ``reason`` why it stopped."""
+
+    correct: bool
+    reason: str
+    score: int = 2
+    keep: int = 0
+    offset_m: float = 0.0
+    goal: np.ndarray | None = None
+
+
+def measured_offset_m(d: RecentreDecision) -> float | None:
+    """The berry's offset from the tube axis (m) a look measured, trusted or not; None when it
+    measured none (nothing seen, or a sighting it could not place)."""
+    seen = d.detection_score > 0 and (d.goal is not None or d.offset_m > 0.0 or d.score_if_no_motion == 2)
+    return d.offset_m if seen else None
+
+
+def _measured(d: RecentreDecision) -> bool:
+    return measured_offset_m(d) is not None
+
+
+def _trusted(d: RecentreDecision) -> bool:
+    """A look whose offset may be corrected from (measured, and not over ``recentre_max_m``)."""
+    return _measured(d) and (d.goal is not None or d.score_if_no_motion == 2)
+
+
+def next_recentre_action(looks: list[RecentreDecision], profile: CropSequence) -> ServoAction:
+    """The re-centre servo's next action from its looks so far (``looks[k]``: what the palm view
+    said at the pose the ``k``-th correction left the tube at, ``looks[0]`` at the approach's).
+
+    Stops Complete when the latest look finds the berry within ``recentre_tolerance_m`` of the
+    tube axis. A first look that saw nothing, or an offset over ``recentre_max_m``, keeps the
+    approach's pose with that look's own score (the ingestion goes on open loop: Partial). Later
+    it gives up Partial, keeping the pose of the look that saw the berry nearest the axis, when a
+    look loses the berry, when a correction did not shrink the offset (diverging: the arm's
+    motion and the palm view's measurement disagree, so more corrections would not converge) or
+    once ``recentre_max_corrections`` corrections have been made. Otherwise it corrects to the latest look's goal."""
+    if not looks:
+        raise ValueError("the re-centre servo needs at least one look")
+    last, k = looks[-1], len(looks) - 1
+    tol_mm = profile.recentre_tolerance_m * 1000
+    if _trusted(last) and last.goal is None:  # within tolerance: no motion needed
+        what = "already centred" if k == 0 else f"centred after {k} correction(s)"
+        return ServoAction(False, f"{what}: {last.offset_m * 1000:.1f} mm off the tube axis (tolerance "
+                                  f"{tol_mm:.1f} mm)", 2, k, last.offset_m)
+    if k == 0:
+        if not _trusted(last):
+            return ServoAction(False, last.reason, last.score_if_no_motion, 0, last.offset_m)
+        return ServoAction(True, last.reason, goal=last.goal, offset_m=last.offset_m)
+    best = min((i for i, d in enumerate(looks) if _trusted(d)), key=lambda i: looks[i].offset_m)
+    kept = f"kept the pose of look {best} ({looks[best].offset_m * 1000:.1f} mm off the axis)"
+    if not _measured(last):
+        why = f"berry lost after correction {k} ({last.reason})"
+    elif last.offset_m >= looks[k - 1].offset_m:
+        why = (f"diverging: correction {k} left {last.offset_m * 1000:.1f} mm, not less than the "
+               f"{looks[k - 1].offset_m * 1000:.1f} mm before it")
+    elif k >= profile.recentre_max_corrections:
+        why = (f"still {last.offset_m * 1000:.1f} mm off the axis after {k} correction(s) (tolerance "
+               f"{tol_mm:.1f} mm, at most {profile.recentre_max_corrections})")
+    else:
+        return ServoAction(True, last.reason, goal=last.goal, offset_m=last.offset_m)
+    return ServoAction(False, f"{why}: {kept}", 1, best, looks[best].offset_m)

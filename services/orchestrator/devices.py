@@ -38,6 +38,8 @@ class DeviceReport:
     link_error: str
     estopped: bool
     received_s: float
+    #: The link is open but the device has not sent its first status yet: a start-up, not a fault.
+    starting: bool = False
 
 
 def report_from_joint_state(msg: JointState, received_s: float) -> DeviceReport:
@@ -48,7 +50,8 @@ def report_from_joint_state(msg: JointState, received_s: float) -> DeviceReport:
 def report_from_gripper_state(msg: GripperState, received_s: float) -> DeviceReport:
     """The gripper's report: the board link (``connected``) and the e-stop the gripper latched."""
     why = "" if msg.connected else (f"board link down ({msg.fault or msg.state or 'disconnected'})")
-    return DeviceReport(bool(msg.connected), why, bool(msg.estopped), received_s)
+    starting = not msg.connected and msg.state == "connecting" and not msg.fault
+    return DeviceReport(bool(msg.connected), why, bool(msg.estopped), received_s, starting)
 
 
 class DeviceReports:
@@ -90,14 +93,21 @@ class DeviceReports:
 
     def links_down(self) -> list[str]:
         """Why each heard-from device's link is down (or its reports stopped); [] when all are up."""
-        now = self._clock_s()
+        return [why for why, _ in self._down(self._clock_s())]
+
+    def links_starting(self) -> list[str]:
+        """Of :meth:`links_down`, those down only because the device is still starting (its link
+        open, its first status not in yet): worth a retry in a moment, unlike a fault."""
+        return [why for why, starting in self._down(self._clock_s()) if starting]
+
+    def _down(self, now: float) -> list[tuple[str, bool]]:
         out = []
         for device in DEVICES:
             r = self._fresh(device, now)
             if isinstance(r, str):
-                out.append(r)
+                out.append((r, False))
             elif r is not None and not r.link_ok:
-                out.append(f"{device}: {r.link_error or 'device link down'}")
+                out.append((f"{device}: {r.link_error or 'device link down'}", r.starting))
         return out
 
     def latched(self) -> list[str]:

@@ -54,7 +54,7 @@ def _problem(description: str) -> dict:
 RUN_REFUSALS = {409: _problem("an e-stop is engaged or latched by a device, a device link is down, or a run "
                               "is active (``active_run``)"),
                 422: _problem("unknown crop, too many targets, or a malformed body"),
-                503: _problem("a required service is not alive")}
+                503: _problem("a required service is not alive, or a device link is still starting")}
 NOT_FOUND = {404: _problem("no such run")}
 NOT_ACTIVE = {409: _problem("the run is not active")}
 

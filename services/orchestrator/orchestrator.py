@@ -154,7 +154,8 @@ class Orchestrator:
             admission.check_admission(
                 request, self.settings, estop_refusal=self.estop.refusal(),
                 missing=[s for s in self.settings.required_services if not self._monitor.is_alive(s)],
-                links_down=self.devices.links_down(), active=self._active)
+                links_down=self.devices.links_down(), active=self._active,
+                links_starting=self.devices.links_starting())
             run = admission.new_run(request, self.settings)
             self._active = run
             self._runs[run.run_id] = run

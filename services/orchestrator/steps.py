@@ -19,6 +19,7 @@ check is stopped and joined and the step still recorded.
 
 from __future__ import annotations
 
+import concurrent.futures
 import threading
 import time
 from dataclasses import dataclass, field
@@ -84,9 +85,16 @@ class AttemptContext:
 #: What a check left running returns: the step's final score (2, 1, 0), why, and data for its record.
 Verdict = tuple[int, str, dict]
 
+#: Checks running at once in this process (one per active run; several orchestrators in a test).
+CHECK_WORKERS = 8
+#: The threads checks run in, started once and kept: starting a thread waits until the new thread
+#: has run, which on a loaded machine held the step that leaves its check running for milliseconds.
+#: A worker carries its check's name (``orch-check-<name>``) only while the check runs.
+_CHECK_POOL = concurrent.futures.ThreadPoolExecutor(max_workers=CHECK_WORKERS, thread_name_prefix="orch-idle")
+
 
 class PendingCheck:
-    """A step's check running in a thread of its own while the next step runs.
+    """A step's check running in a worker thread (kept between checks) while the next step runs.
 
     ``body(stop, trace)`` computes the :data:`Verdict`; it must return soon after ``stop`` is set
     or the run is aborted (its queries go through :class:`GuardedCalls`, which abandon on an
@@ -104,23 +112,30 @@ class PendingCheck:
         self.started = time.perf_counter()
         self.took_s = 0.0
         self.waited_s = 0.0
-        self._thread = threading.Thread(target=self._work, name=f"orch-check-{name}", daemon=True)
-        self._thread.start()
+        self._name = f"orch-check-{name}"
+        self._future = _CHECK_POOL.submit(self._work)
 
     def _work(self) -> None:
+        me = threading.current_thread()
+        idle_name, me.name = me.name, self._name
         try:
             self._result = self._body(self._stop, self.trace)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the attempt's thread by verdict()
             self._error = exc
         finally:
             self.took_s = time.perf_counter() - self.started
+            me.name = idle_name
+
+    def _join(self, timeout_s: float | None) -> bool:
+        """Wait up to ``timeout_s`` (s; None: until it ends) for the check; True once it ended."""
+        done, _ = concurrent.futures.wait([self._future], timeout=timeout_s)
+        return bool(done)
 
     def verdict(self) -> Verdict:
         """Wait for the check and return its verdict; re-raises what ended it (an abort, a cancel,
         a bug); an abort or a cancel meanwhile ends the wait."""
         t0 = time.perf_counter()
-        while self._thread.is_alive():
-            self._thread.join(ABORT_POLL_S)
+        while not self._join(ABORT_POLL_S):
             check(self._run)
         self.waited_s = time.perf_counter() - t0
         if self._error is not None:
@@ -129,10 +144,10 @@ class PendingCheck:
         return self._result
 
     def stop(self) -> Verdict | None:
-        """End the check now and join its thread (its query in flight ends within its timeout,
+        """End the check now and wait for it to end (its query in flight ends within its timeout,
         at once when the run is aborted); the verdict if it came before, else None."""
         self._stop.set()
-        self._thread.join()
+        self._join(None)
         return self._result
 
 

@@ -79,10 +79,16 @@ def _detach_goal(ctx: AttemptContext) -> np.ndarray:
 
 
 def recentre(kit: StepKit, ctx: AttemptContext) -> StepOutcome:
-    """Re-centre with the in-palm camera, or a no-op scored from the main detection. At the
-    pre-grasp point the vision service grabs and detects one in-palm frame (the twin renders it
-    from the arm's true pose) and the correction is read off the image; a vision service that does
-    not serve the palm camera leaves the pose service's 3-D palm targets as the source."""
+    """Re-centre with the in-palm camera: a visual servo of the last centimetres, or a no-op
+    scored from the main detection. At the pre-grasp point the vision service grabs and detects an
+    in-palm frame (the twin renders it from the arm's true pose) and the correction is read off
+    the image; after each correction it looks again from the new pose, until the berry lies within
+    the crop's ``recentre_tolerance_m`` of the tube axis or :func:`decisions.next_recentre_action`
+    gives up (berry lost, a correction that did not shrink the offset, ``recentre_max_corrections``
+    spent), keeping the pose of the look nearest the axis. Each look is kept in the step's data;
+    the detection sub-task is scored from the first look, the re-centre from the kept offset. A
+    vision service that does not serve the palm camera leaves the pose service's 3-D palm targets
+    as the source."""
     ctx.chain.begin(Step.RECENTRE, ctx.receipt)
     run, att, rec = ctx.run, ctx.att, kit.recorder
     palm = kit.settings.palm_camera
@@ -92,28 +98,79 @@ def recentre(kit: StepKit, ctx: AttemptContext) -> StepOutcome:
         rec.score(run, att, "recentre_detection", NOT_PERFORMED, "no palm camera")
         rec.score(run, att, "recentre", NOT_PERFORMED, "no palm camera: no correction")
         return StepOutcome(NOT_PERFORMED, "no palm camera: not performed", {"T_base_goal": ctx.goal})
-    decision = _palm_decision(kit, ctx, palm)
-    if decision.goal is not None and ctx.deviation_rad > 0.0:
-        # A correction moves the tube; it keeps the tool axis the tilted approach arrived with.
-        decision.goal = np.array(decision.goal, dtype=float)
-        decision.goal[:3, :3] = ctx.goal[:3, :3]
-    rec.score(run, att, "recentre_detection", decision.detection_score, decision.reason)
-    if decision.goal is None:
-        rec.score(run, att, "recentre", decision.score_if_no_motion, decision.reason)
-        return StepOutcome(decision.score_if_no_motion, decision.reason, {"T_base_goal": ctx.goal})
-    req = recentre_request(ctx.chain, decision.goal, kit.header(), ctx.item_length_m)
-    plan, why = kit.calls.plan(run, ctx.chain, Step.RECENTRE, req)
-    if plan is None:
-        # The correction is unreachable: ingest from where the approach put us.
-        rec.score(run, att, "recentre", 1, why)
-        return StepOutcome(1, f"correction not planned: {why}", {"T_base_goal": ctx.goal})
-    att.plans["recentre"] = plan.plan_id
-    score, why = kit.calls.execute(run, ctx.chain, plan)
-    why = why or f"corrected {decision.offset_m * 1000:.1f} mm ({decision.reason})"
+    looks: list[decisions.RecentreDecision] = []
+    poses: list[np.ndarray] = []  # the grasp pose the tube stood before when each look was taken
+    log_rows: list[dict] = []
+    while True:
+        seen_s = run.trace.get("perception_s", 0.0)
+        decision = _palm_decision(kit, ctx, palm)
+        if decision.goal is not None and ctx.deviation_rad > 0.0:
+            # A correction moves the tube; it keeps the tool axis the tilted approach arrived with.
+            decision.goal = np.array(decision.goal, dtype=float)
+            decision.goal[:3, :3] = ctx.goal[:3, :3]
+        looks.append(decision)
+        poses.append(ctx.goal)
+        # The palm camera's capture and detection time of this look (ms): what each look costs.
+        look_s = run.trace.get("perception_s", 0.0) - seen_s
+        log_rows.append({**_look_row(decision), "vision_ms": round(1000 * look_s, 1)})
+        if len(looks) == 1:
+            rec.score(run, att, "recentre_detection", decision.detection_score, decision.reason)
+        action = decisions.next_recentre_action(looks, run.profile)
+        if not action.correct:
+            break
+        moved, why = _move_tube(kit, ctx, action.goal)
+        if moved == 0:  # the arm stopped somewhere on the way: nothing may continue
+            rec.score(run, att, "recentre", 0, why)
+            return StepOutcome(0, why, _servo_data(ctx, log_rows))
+        if moved is None:  # the correction is unreachable: ingest from where the tube stands
+            action = decisions.ServoAction(False, f"correction {len(looks)} not planned: {why}", 1,
+                                           len(looks) - 1, decision.offset_m)
+            break
+        ctx.goal = action.goal
+        log_rows[-1]["corrected_mm"] = round(action.offset_m * 1000, 2)
+    score, why = action.score, action.reason
+    if action.keep != len(looks) - 1:
+        # Back to the pose that saw the berry nearest the axis (the later correction made it worse).
+        moved, back_why = _move_tube(kit, ctx, poses[action.keep])
+        if moved == 0:
+            rec.score(run, att, "recentre", 0, back_why)
+            return StepOutcome(0, back_why, _servo_data(ctx, log_rows))
+        if moved is None:
+            why = f"{why}; the return to it did not plan ({back_why}): ingesting from the last pose"
+            score = min(score, 1)
+        else:
+            ctx.goal = poses[action.keep]
     rec.score(run, att, "recentre", score, why)
-    if score:
-        ctx.goal = decision.goal
-    return StepOutcome(score, why, {"T_base_goal": ctx.goal})
+    return StepOutcome(score, why, _servo_data(ctx, log_rows, action.offset_m))
+
+
+def _look_row(d: decisions.RecentreDecision) -> dict:
+    """One look of the servo as its step record keeps it: the offset (mm, None when the berry was
+    not measured), the detection's score and the reason."""
+    offset = decisions.measured_offset_m(d)
+    return {"offset_mm": None if offset is None else round(offset * 1000, 2), "detection_score": d.detection_score,
+            "reason": d.reason}
+
+
+def _servo_data(ctx: AttemptContext, rows: list[dict], offset_m: float | None = None) -> dict:
+    """The re-centre step's record data: the goal it left, every look and the kept offset (mm)."""
+    data = {"T_base_goal": ctx.goal, "recentre_looks": rows,
+            "recentre_corrections": sum(1 for r in rows if "corrected_mm" in r)}
+    if offset_m is not None:
+        data["recentre_offset_mm"] = round(offset_m * 1000, 2)
+    return data
+
+
+def _move_tube(kit: StepKit, ctx: AttemptContext, goal: np.ndarray) -> tuple[int | None, str]:
+    """Move the tube to the pre-grasp point of ``goal`` (4x4, m) with a re-centre plan: (2, "") when
+    done, (None, why) when it did not plan (nothing moved), (0, why) when the execution failed."""
+    req = recentre_request(ctx.chain, goal, kit.header(), ctx.item_length_m)
+    plan, why = kit.calls.plan(ctx.run, ctx.chain, Step.RECENTRE, req)
+    if plan is None:
+        return None, why
+    ctx.att.plans["recentre"] = plan.plan_id
+    score, why = kit.calls.execute(ctx.run, ctx.chain, plan)
+    return (2, "") if score else (0, why)
 
 
 def _palm_decision(kit: StepKit, ctx: AttemptContext, palm: str) -> decisions.RecentreDecision:
@@ -167,7 +224,7 @@ def _verified_grab(profile, checks: dict, target_kpa: float | None = None, close
 
 def inflation(kit: StepKit, ctx: AttemptContext) -> StepOutcome:
     """The grab: inflate to the crop's pressure within its timeout, verified on the pressure curve
-    (the palm-view check of the berry in the tube needs a palm detector: verify.NEEDS_PALM_CAMERA)."""
+    (the palm view of the berry in the tube is not checked: verify.NEEDS_PALM_CAMERA)."""
     p = ctx.run.profile
     cmd = inflate_command(ctx.chain, ctx.receipt, kit.header(), p.inflate_kpa, p.inflate_timeout_s)
     checks: dict = {}
@@ -193,7 +250,7 @@ def detach(kit: StepKit, ctx: AttemptContext) -> StepOutcome:
 
 def _camera_check(kit: StepKit, ctx: AttemptContext, pulled: StepOutcome,
                   after_ns: int) -> Callable[[threading.Event, dict], Verdict]:
-    """The detach's verdict from the main camera: a frame published at or after ``after_ns`` (ns,
+    """The detach's verdict from the main camera: a frame captured at or after ``after_ns`` (ns,
     wall clock: the pull's end) must not show the berry where it hung (verify.check_detached);
     one that does fails the detach. The camera keeps looking during the discard move, which
     carries the tube away from the stem."""
@@ -235,7 +292,7 @@ def discard(kit: StepKit, ctx: AttemptContext) -> StepOutcome:
 
 def release(kit: StepKit, ctx: AttemptContext) -> StepOutcome:
     """The sequenced release over the punnet, verified on the pressure the board reports after it
-    (the punnet view needs the palm camera: verify.NEEDS_PALM_CAMERA)."""
+    (the punnet view is not checked: verify.NEEDS_PALM_CAMERA)."""
     cmd = release_command(ctx.chain, ctx.receipt, kit.header())
     scorer = verify.check_released if kit.settings.closed_loop else verify.reply_only
     return gripper_step(kit, ctx, cmd, kit.settings.timeouts.release_s, scorer, releases=True)

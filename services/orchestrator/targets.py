@@ -100,9 +100,11 @@ def next_target(calls: GuardedCalls, run: Run, camera: str,
 
 def targets_after(calls: GuardedCalls, run: Run, camera: str, after_ns: int, *, trace: dict | None = None,
                   stop: threading.Event | None = None) -> TargetSet | None:
-    """The first target set ``camera``'s pose service published at or after ``after_ns`` (wall
+    """The first target set of ``camera`` whose image was captured at or after ``after_ns`` (wall
     clock, ns), or None if none comes within ``timeouts.targets_s``, the service stops answering
-    or ``stop`` is set. Its image may be up to one vision-pipeline latency older than its stamp.
+    or ``stop`` is set. Judged by the image's capture stamp (``frame_stamp_ns``), not the set's
+    own: a frame captured before ``after_ns`` and estimated after it shows the world before it.
+    A set without a capture stamp is judged by its own (an upper bound on its image's age).
     ``trace``: where the queries' time goes (:meth:`GuardedCalls.call`)."""
     deadline = time.monotonic() + calls.settings.timeouts.targets_s
     stop = stop or threading.Event()
@@ -112,7 +114,7 @@ def targets_after(calls: GuardedCalls, run: Run, camera: str, after_ns: int, *, 
             ts = calls.targets(run, camera, trace)
         except QueryFailed:
             return None
-        if ts.header.stamp_ns >= after_ns:
+        if (ts.frame_stamp_ns or ts.header.stamp_ns) >= after_ns:
             return ts
         if time.monotonic() + FRAME_POLL_S > deadline:
             return None

@@ -17,10 +17,19 @@ Checks performed with the evidence this cell has:
   detach fails the attempt at the detach before anything is let go over the punnet;
 * release: the pressure the board reports after the release (:func:`check_released`).
 
-Checks that need the in-palm camera and its detector, which this cell does not have, and that are
-therefore NOT performed (:data:`NEEDS_PALM_CAMERA`): the berry in the tube after the ingestion,
-the berry still in the tube after the inflation, and the punnet view after the release. Without
-them an ingestion is scored from its motion alone and a release from its pressure alone.
+Checks of the palm view that are NOT performed (:data:`NEEDS_PALM_CAMERA`), and why. The cell
+has the in-palm camera and a palm-view detector, but that detector is trained on the view at the
+pre-grasp point, where the berry is about 85 mm ahead of the lens and 90 px across. Inside the
+tube its centre is the palm's set-back (40 mm) ahead and its near end under 20 mm: it fills the
+middle of the image (220 px across), and the detector finds no berry there (none in 18
+twin renders of the tube on the berry over nine grid cells, 18 of 18 at the pre-grasp point,
+:mod:`tests.pure.test_orchestrator_verify_palm`). The endoscope has no depth, so depth over the
+tube's inner disc is no evidence either; the twin draws no tube wall for the palm camera, and
+inflating does not change its view of the berry. The berry in the tube after the ingestion, still
+in it after the inflation, and the punnet view after the release stay unchecked: an ingestion is
+scored from its motion alone and a release from its pressure alone. A palm detector trained on
+in-tube views as well would make the first two checkable from the berry's box (its width against
+the one at the set-back depth, its centre against the tube axis).
 """
 
 from __future__ import annotations
@@ -31,10 +40,11 @@ from schemas import GripperResult, TargetPose
 from services.orchestrator.decisions import target_position_base
 from services.orchestrator.settings import CropSequence
 
-#: The checks this module cannot make without an in-palm camera and a palm-view detector.
+#: The palm-view checks this module does not make: the shipped palm detector, trained at the
+#: pre-grasp point, sees no berry inside the tube (see the module docstring).
 NEEDS_PALM_CAMERA: tuple[str, ...] = (
-    "ingestion: the berry seen inside the tube (palm view)",
-    "inflation: the berry still seen inside the tube once inflated (palm view)",
+    "ingestion: the berry seen inside the tube (palm view; needs a detector trained on in-tube views)",
+    "inflation: the berry still seen inside the tube once inflated (palm view; the same detector)",
     "release: the berry seen in the punnet (punnet view from the palm camera)",
 )
 

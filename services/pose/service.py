@@ -102,7 +102,8 @@ class PoseService:
         pub = self._targets_pub[cam]
         timings = {"pose": 1e3 * (time.perf_counter() - t0),
                    **{f"skipped_{k}": float(v) for k, v in found.skipped.items()}}
-        out = TargetSet(header=pub.header(ds.header.frame_id), camera_id=cam, targets=found.targets, timings_ms=timings)
+        out = TargetSet(header=pub.header(ds.header.frame_id), camera_id=cam, targets=found.targets, timings_ms=timings,
+                        frame_stamp_ns=ds.frame_stamp_ns)
         self.cache.add(cam, ds.header.frame_id, pub.publish(out))  # encoded once: queries reuse the bytes
         return out
 

@@ -5,6 +5,7 @@ renders and ground-truth messages made from them. Pure (no bus); the service wra
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -46,6 +47,9 @@ class RenderJob:
     T_base_camera_reported: np.ndarray | None = None
     #: Reported over true depth (a calibration's scale error; 1 = exact).
     depth_scale: float = 1.0
+    #: When the world was sampled for this render (ns, wall clock): the frame's capture time, as a
+    #: real camera stamps its exposure, not when the render finished tens of ms later.
+    sampled_ns: int = field(default_factory=time.time_ns)
 
     def run(self, noise: bool = True) -> Render:
         profile = profile_for(self.camera)
@@ -65,7 +69,8 @@ class RenderJob:
         if r.depth is not None:
             depth = ImagePlane.from_array(r.depth, "raw" if encoding == "raw" else "png")
         cam_id = self.camera.id
-        return CameraFrame(header=Header(seq=seq, frame_id=f"{cam_id}-{seq}", source="twin"), camera_id=cam_id,
+        header = Header(seq=seq, stamp_ns=self.sampled_ns, frame_id=f"{cam_id}-{seq}", source="twin")
+        return CameraFrame(header=header, camera_id=cam_id,
                            intrinsics=r.intrinsics, rgb=ImagePlane.from_array(r.rgb, encoding), depth=depth,
                            T_base_camera=r.T_base_camera)
 

@@ -105,4 +105,4 @@ def detect_frame(frame: CameraFrame, detector: Detector, segmenter: Segmenter | 
                                       source=opts.source),
                         camera_id=frame.camera_id, image_width=w, image_height=h, intrinsics=frame.intrinsics,
                         T_base_camera=frame.T_base_camera, detections=detections, model_name=model_name,
-                        timings_ms={k: round(v, 3) for k, v in timings.items()})
+                        timings_ms={k: round(v, 3) for k, v in timings.items()}, frame_stamp_ns=frame.header.stamp_ns)

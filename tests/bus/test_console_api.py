@@ -218,17 +218,34 @@ def test_state_carries_one_status_model_and_warns_of_a_crop_the_scene_does_not_s
     assert p["kpa"] == [1.0, 5.0, 9.0] and all(-p["window_s"] <= t <= 0 for t in p["t_s"])
 
 
+#: The longest a held execution waits for its release (s): a bound on a test that forgot to let go.
+HOLD_LIMIT_S = 10.0
+
+
+def hold_executions(script: Script, kind: str) -> threading.Event:
+    """Hold every execution of plans of ``kind`` until the returned event is set: the run stays in
+    that step for as long as the test needs, without a guessed wall-clock window."""
+    release = threading.Event()
+    script.hooks[f"execute:{kind}"] = lambda: release.wait(HOLD_LIMIT_S)
+    return release
+
+
 def test_history_flags_stopped_runs_and_leaves_them_out_of_the_statistics_unless_asked(cell):
     net, script, peers, orch = cell
-    script.motion_wait_s = {"approach": 0.5}
-    script.remove_picked = False  # the second run finds the same targets
+    berries = list(script.targets)
     client = TestClient(create_app(orch, HttpSettings()))
     done = client.post("/runs", json={"crop": "blackberry", "max_targets": 2}).json()["run_id"]
     wait_for(lambda: client.get(f"/runs/{done}").json()["state"] == "finished")
-    stopped = client.post("/runs", json={"crop": "blackberry", "max_targets": 2}).json()["run_id"]
-    wait_for(lambda: client.get(f"/runs/{stopped}").json()["current_step"] == "approach")
-    client.post("/estop", json={"reason": "operator"})
-    wait_for(lambda: client.get(f"/runs/{stopped}").json()["state"] == "aborted")
+    # The second run finds the same berries and is held in its first approach until the e-stop.
+    script.targets = berries
+    in_approach = hold_executions(script, "approach")
+    try:
+        stopped = client.post("/runs", json={"crop": "blackberry", "max_targets": 2}).json()["run_id"]
+        wait_for(lambda: client.get(f"/runs/{stopped}").json()["current_step"] == "approach")
+        client.post("/estop", json={"reason": "operator"})
+        wait_for(lambda: client.get(f"/runs/{stopped}").json()["state"] == "aborted")
+    finally:
+        in_approach.set()
     # The status names the step the e-stop cut off.
     st = client.get("/console/api/state").json()["status"]
     assert st["interrupted"]["run_id"] == stopped and st["interrupted"]["step"] == "approach"
@@ -260,13 +277,15 @@ def test_home_is_guarded_and_plans_and_executes_a_validated_home_motion(cell):
     r = client.post("/console/api/home")
     assert r.status_code == 200 and r.json()["ok"], r.json()
     assert [k for _, k, _ in peers.executed_ok] == ["home"]
-    script.motion_wait_s = {"approach": 1.0}
-    script.remove_picked = False
-    run_id = client.post("/runs", json={"crop": "blackberry", "max_targets": 1}).json()["run_id"]
-    wait_for(lambda: client.get(f"/runs/{run_id}").json()["current_step"] == "approach")
-    r = client.post("/console/api/home")
-    assert r.status_code == 409 and run_id in r.json()["detail"]
-    assert client.get("/console/api/state").json()["status"]["can_home"] is False
+    in_approach = hold_executions(script, "approach")
+    try:
+        run_id = client.post("/runs", json={"crop": "blackberry", "max_targets": 1}).json()["run_id"]
+        wait_for(lambda: client.get(f"/runs/{run_id}").json()["current_step"] == "approach")
+        r = client.post("/console/api/home")
+        assert r.status_code == 409 and run_id in r.json()["detail"]
+        assert client.get("/console/api/state").json()["status"]["can_home"] is False
+    finally:
+        in_approach.set()
     wait_for(lambda: client.get(f"/runs/{run_id}").json()["state"] == "finished")
     script.plan_refusals = {"home": "unreachable: test"}
     r = client.post("/console/api/home")
@@ -369,8 +388,13 @@ def test_the_push_channel_wants_a_ticket_and_pushes_arm_state_and_frames(cell, r
 
 #: The fake camera's rate (fps) in the push-channel rate test: the twin camera's 25 fps.
 CAMERA_FPS = 25.0
-#: Its measuring window (s) and what the page must get of it (the acceptance's 90 % or 10 fps).
-PUSH_WINDOW_S, PUSH_SHARE, PUSH_FLOOR_FPS = 4.0, 0.9, 10.0
+#: Its measuring window (s) and what the page must get of it (the acceptance's 90 % or 10 fps): at
+#: 25 fps the floor decides, so 1.5 s (37 frames, 15 needed) already tells a channel that keeps up
+#: from one that falls behind; the cell depth measures the console over longer runs.
+PUSH_WINDOW_S, PUSH_SHARE, PUSH_FLOOR_FPS = 1.5, 0.9, 10.0
+#: Frames published before the window opens (half a second at CAMERA_FPS): the channel's first
+#: subscription and encoder start are not the rate under test.
+PUSH_WARMUP_FRAMES = int(CAMERA_FPS / 2)
 
 
 def test_the_push_channel_keeps_up_with_a_camera_at_its_rate(cell):
@@ -416,7 +440,7 @@ def test_the_push_channel_keeps_up_with_a_camera_at_its_rate(cell):
         threading.Thread(target=camera, daemon=True).start()
         pushed: list[str] = []
         try:
-            while len(published) < CAMERA_FPS:  # a second of warm-up
+            while len(published) < PUSH_WARMUP_FRAMES:
                 ws.receive()
             first = len(published)
             t_end = time.monotonic() + PUSH_WINDOW_S
@@ -452,7 +476,7 @@ def test_gripper_states_alone_are_pushed_at_a_tenth_of_a_second_and_joint_states
             board.put(GripperState(header=board.header(), connected=True, pressure_kpa=1.0))
             time.sleep(0.02)
 
-    window_s = 1.0
+    window_s = 0.5  # 25 board states: enough to tell the 0.1 s pacing (6 at most) from none
     ticket = client.post("/console/api/live-ticket").json()["ticket"]
     with client.websocket_connect(f"/console/api/live?ticket={ticket}") as ws:
         threading.Thread(target=board_at_50_hz, daemon=True).start()

@@ -26,7 +26,9 @@ from services.orchestrator.settings import HttpSettings, OrchestratorSettings
 N_STOPS = 9
 #: The fake camera's rate (fps), the twin camera's.
 CAMERA_FPS = 25.0
-#: How long (s) the page withholds its acks, then acks at once, in the flow-control test.
+#: How long (s) the page acks, withholds its acks, then acks again, in the flow-control test: a
+#: few FRAME_ACK_WAIT_S, so silent it gets about 3 + 2 pictures against the camera's 40, and the
+#: acking phases stay well clear of twice that on a loaded machine (1.0 s failed there).
 SILENT_S = 1.6
 W, H = 160, 120
 

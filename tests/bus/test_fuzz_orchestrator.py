@@ -1,11 +1,11 @@
-"""The orchestrator against hostile inputs: thousands of random event sequences through its
-guarded state machine, and peers whose every reply is garbage, truncated, of another schema or
-a plan with NaN or no waypoints. No grab precedes its approach, no motion runs without a plan
-the motion service produced and okayed, the run ends recorded, nothing crashes."""
+"""The orchestrator against hostile inputs: random event sequences through its guarded state
+machine (a thousand with ``HARVEST_FUZZ_EXAMPLES=full``), and peers whose every reply is garbage,
+truncated, of another schema or a plan with NaN or no waypoints. No grab precedes its approach,
+no motion runs without a plan the motion service produced and okayed, the run ends recorded,
+nothing crashes."""
 
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
@@ -19,15 +19,17 @@ from services.common.fakebus import FakeBus, FakeNetwork
 from services.integration.scripted import PEER_SERVICES, make_target
 from services.orchestrator.service import Orchestrator, RunRequest
 from services.orchestrator.settings import OrchestratorSettings, StepTimeouts
+from tests.support.fuzz import examples
 from tests.support.payloads import malformed, nan_arrays
 from tests.support.sequence_driver import ChainMachine
 
-#: Random command sequences the guarded chain is driven through (30 steps each; the existing
-#: test_orchestrator_sequence.py runs 60, this is the volume the issue asks for).
-SEQUENCES = int(os.environ.get("HARVEST_FUZZ_SEQUENCES", "1000"))
+#: Random command sequences the guarded chain is driven through (30 steps each, about 5 ms a
+#: sequence): 150 in the fast loop (tests/pure/test_orchestrator_sequence.py drives the same machine
+#: further); ``HARVEST_FUZZ_EXAMPLES=full`` runs the thousand the issue asks for.
+SEQUENCES = examples(fast=150, full=1000)
 
 
-def test_thousands_of_random_sequences_never_grab_before_approach_or_move_without_a_plan():
+def test_random_sequences_never_grab_before_approach_or_move_without_a_plan():
     run_state_machine_as_test(ChainMachine, settings=hsettings(max_examples=SEQUENCES, stateful_step_count=30,
                                                                deadline=None, derandomize=True))
 

@@ -12,18 +12,23 @@ import pytest
 from schemas.gripper import GripperResult
 from services.common.bus import RemoteError
 from services.gripper import protocol as P
+from services.gripper.interlock import APPROACH_STALE_S
 from tests.support.gripper_cell import GripperCell
 from tests.support.waiting import wait_until
 
 #: Board clock speed (the 2 s inflation takes 0.4 s; the 3 s watchdog 0.6 s).
 SCALE = 5.0
+#: The board clock in the test that outlasts the board's watchdog while held: 0.3 s of wall time
+#: is the watchdog's 3 s, and the driver's 0.05 s keepalives are still six to a watchdog period.
+HOLD_SCALE = 10.0
 
 
 class Cell(GripperCell):
-    """The shared gripper cell at SCALE, with the inflate these tests send."""
+    """The shared gripper cell at ``scale`` (default SCALE), with the inflate these tests send."""
 
-    def __init__(self):
-        super().__init__(time_scale=SCALE)
+    def __init__(self, scale: float = SCALE):
+        super().__init__(time_scale=scale)
+        self.scale = scale
 
     def inflate(self, sender=None, target: str = "b1") -> GripperResult:
         return self.command("inflate", sender=sender, target=target, target_kpa=16.0, timeout_s=2.5)
@@ -34,8 +39,8 @@ class Cell(GripperCell):
 
 
 @pytest.fixture
-def cell():
-    c = Cell()
+def cell(request):
+    c = Cell(getattr(request, "param", SCALE))
     yield c
     c.close()
 
@@ -83,9 +88,10 @@ def test_no_inflate_before_motion_reports_the_approach_of_that_target(cell):
 
 
 def test_no_inflate_once_motion_has_gone_quiet(cell):
-    time.sleep(2.0 / 5.0)  # two of motion's 5 Hz states reach the gripper
-    cell.motion.close()  # motion stopped publishing: its last word no longer vouches for the approach
-    time.sleep(1.2)
+    # Motion's state has reached the gripper and vouches for the approach ...
+    assert wait_until(lambda: cell.svc.handlers.approach.refusal("b1", wait_s=0.0) == "", 2.0)
+    cell.motion.close()  # ... then motion stopped publishing: its last word no longer vouches for it
+    time.sleep(APPROACH_STALE_S + 0.2)
     with pytest.raises(RemoteError, match="old: no approach is known"):
         cell.inflate()
     assert cell.never_pumped()
@@ -113,8 +119,9 @@ def test_the_board_watchdog_vents_when_the_commander_goes_and_the_services_relea
     assert cell.driver.stats["keepalives_withheld"] > 0
 
 
+@pytest.mark.parametrize("cell", [HOLD_SCALE], indirect=True)
 def test_while_legitimately_held_keepalives_keep_the_board_holding(cell):
     assert cell.inflate().ok
-    time.sleep(1.5 * P.HOST_WATCHDOG_S / SCALE)  # longer than the board's watchdog
+    time.sleep(1.5 * P.HOST_WATCHDOG_S / cell.scale)  # longer than the board's watchdog
     assert cell.board.true_state().phase == "holding" and cell.board.true_state().pressure_kpa > 15.0
     assert not cell.board.true_state().board_faults & P.Fault.WATCHDOG

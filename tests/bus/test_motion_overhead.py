@@ -210,3 +210,60 @@ def test_an_arm_that_stops_answering_refuses_the_execution_instead_of_using_the_
     with pytest.raises(RemoteError, match="joints cannot be read"):
         c.execute(plan.plan_id)
     assert np.abs(c.arm.true_joints() - robot.home).max() < 1e-9
+
+
+def test_a_plan_after_a_confirmed_arrival_starts_from_that_reading_and_the_execute_still_reads(quiet_cell, robot):
+    """After an execution whose arrival a reading confirmed, with nothing sent to the arm since,
+    the next plan starts from that reading (no read of its own); the execute after it still reads
+    the arm after its request arrived, so a push in between is refused there."""
+    c = quiet_cell
+    first = c.plan("discard")
+    assert first.ok, first.reason
+    assert c.execute(first.plan_id).ok
+    confirmed = c.driver.last_reading.copy()
+    reads = c.reads.angle_reads()
+    shared = c.svc.handlers.plan_starts_shared
+    plan = c.plan("home")
+    assert plan.ok, plan.reason
+    assert c.reads.angle_reads() == reads  # no read for the plan's start
+    assert c.svc.handlers.plan_starts_shared == shared + 1
+    assert np.allclose(plan.waypoints[0], confirmed)
+    c.arm.set_joints(c.arm.true_joints() + PUSH)  # someone moves the arm between the plan and its execute
+    with pytest.raises(RemoteError, match="from the plan's start"):
+        c.execute(plan.plan_id)
+    assert c.reads.angle_reads() == reads + 1  # the start check's own read
+
+
+def test_a_plan_reads_the_arm_when_no_arrival_was_confirmed_or_a_frame_went_out_since(quiet_cell, robot):
+    """No settled reading to start from: at start-up (nothing executed yet), after a STOP (a frame
+    that may move the arm), and when the settled reading is older than the age bound."""
+    c = quiet_cell
+    h = c.svc.handlers
+    reads = c.reads.angle_reads()
+    assert c.plan("discard").ok  # nothing executed since start
+    assert c.reads.angle_reads() == reads + 1
+    done = c.execute(c.plan("discard").plan_id)
+    assert done.ok, done.reason
+    c.driver.stop()  # a frame that may move the arm, after the confirming read
+    reads = c.reads.angle_reads()
+    assert c.plan("home").ok
+    assert c.reads.angle_reads() == reads + 1
+    assert c.execute(c.plan("home").plan_id).ok
+    h.settled_max_age_s = 0.05
+    time.sleep(0.1)  # the confirming read is now older than the bound
+    reads = c.reads.angle_reads()
+    assert c.plan("discard").ok
+    assert c.reads.angle_reads() == reads + 1
+    assert h.plan_starts_shared == 0  # each of these plans read the arm itself
+
+
+def test_planning_time_leaves_out_the_read_of_the_start(quiet_cell):
+    """``planning_ms`` is the planner's time: a read of the arm for the start is overhead, not planning."""
+    c = quiet_cell
+    c.server.hold_next_answer(HOLD_S)  # the plan's start read is answered HOLD_S late
+    t0 = time.perf_counter()
+    plan = c.plan("discard")
+    wall_ms = 1000 * (time.perf_counter() - t0)
+    assert plan.ok, plan.reason
+    assert wall_ms >= 1000 * HOLD_S
+    assert plan.planning_ms < wall_ms - 0.9 * 1000 * HOLD_S

@@ -22,6 +22,7 @@ from services.motion.drivers import DriverTiming, MyCobotDriver
 from services.motion.service import MotionService
 from services.motion.settings import MotionSettings
 from services.motion.sim_arm import SimArmConfig, SimulatedArm, serve_arm_pty
+from tests.support.waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 FAST = DriverTiming(reply_timeout_s=0.2, retries=2, command_interval_s=0.0, poll_interval_s=0.01, timeout_margin_s=1.0)
@@ -224,8 +225,13 @@ def test_joint_states_publish_while_idle_and_malformed_requests_do_not_kill_it(c
     assert cell.execute(cell.plan("home").plan_id).ok
 
 
+#: The arm's speed (rad/s) in the tests of states during a motion: the discard from home then
+#: lasts about half a second, ten polls of the driver, where the default 720 deg/s leaves two.
+LONG_MOTION_SPEED_RAD_S = math.radians(360)
+
+
 def test_joint_states_keep_flowing_during_a_long_execution(robot):
-    cell = Cell(robot, speed_rad_s=math.radians(150))
+    cell = Cell(robot, speed_rad_s=LONG_MOTION_SPEED_RAD_S)
     try:
         plan = cell.plan("discard")
         seen = []
@@ -243,13 +249,13 @@ def test_joint_states_keep_flowing_during_a_long_execution(robot):
 def test_joint_states_carry_the_arm_geometry_and_the_goal_of_the_motion_in_flight(robot):
     """What the console draws comes from motion's own description: the links and the tool at the
     reported joints, and while a plan executes its last waypoint with the arm drawn there."""
-    cell = Cell(robot, speed_rad_s=math.radians(150))
+    cell = Cell(robot, speed_rad_s=LONG_MOTION_SPEED_RAD_S)
     try:
         plan = cell.plan("discard")
         seen: list[JointState] = []
         cell.orch.subscribe(cell.keys.joint_states(), JointState, seen.append)
         assert cell.execute(plan.plan_id).ok
-        time.sleep(0.2)  # an idle state or two after the motion
+        assert wait_until(lambda: not seen[-1].moving, 2.0)  # an idle state after the motion
         moving = [m for m in seen if m.moving]
         assert len(moving) >= 3
         for m in moving:

@@ -15,6 +15,7 @@ from services.common.fakebus import FakeBus, FakeNetwork
 from services.integration.scripted import Executed, Script, ScriptedPeers, make_target
 from services.orchestrator.service import Orchestrator, RunRequest
 from services.orchestrator.settings import OrchestratorSettings
+from tests.support.crops import crops_with
 
 #: How long (s) the pose service takes to answer a targets query once the pull has ended: longer
 #: than the scripted discard (which does not sleep), so a check that ran serially would delay the
@@ -29,7 +30,11 @@ class Cell:
     def __init__(self, tmp_path, script: Script, closed_loop: bool = True):
         self.net, self.script = FakeNetwork(), script
         self.peers = ScriptedPeers(self.net, script)
-        settings = OrchestratorSettings(robot="test", data_dir=tmp_path, palm_camera=None, closed_loop=closed_loop)
+        # No pause before a retry: the order of the commands does not depend on it (it is timed in
+        # test_orchestrator_retries.py); the shipped 0.5 s would only cost wall time.
+        crops = crops_with(tmp_path / "crops", retry_backoff_s=0.0)
+        settings = OrchestratorSettings(robot="test", data_dir=tmp_path, palm_camera=None, closed_loop=closed_loop,
+                                        crops_dir=crops)
         self.orch = Orchestrator(FakeBus(self.net, "test", "orchestrator"), settings).start()
         self.times: list[tuple[str, float]] = []
         self.pulled = False
@@ -43,8 +48,9 @@ class Cell:
             self.pulled = True
             mark("execute:detach")
 
-        def slow_targets() -> None:  # a frame after the pull: the vision and pose latency
+        def slow_targets() -> None:  # the check's frame after the pull: the vision and pose latency
             if self.pulled:
+                self.pulled = False  # later queries (the next target, a retry's look) come at once
                 mark("targets:asked")
                 time.sleep(SLOW_FRAME_S)
                 mark("targets:answered")
@@ -127,8 +133,9 @@ def test_a_berry_still_on_its_stem_fails_the_detach_after_the_discard_and_is_ret
         discard = [s for s in mine if s["step"] == "discard"]
         assert len(discard) == 1 and "not scored" in discard[0]["detail"]
         assert not [s for s in mine if s["step"] == "release"]  # the release step never ran
-    cmds = commands(cell.peers)
-    # Each failed attempt: the discard moved, then the safety release and home, then the retry's approach.
+    # Each failed attempt: the discard moved, then the safety release and home, then the retry's
+    # approach (the check's own frame query runs beside these, wherever the scheduler puts it).
+    cmds = [c for c in commands(cell.peers) if c != "targets"]
     i = cmds.index("done:discard")
     assert cmds[i + 1:i + 4] == ["gripper:release", "plan:home", "execute:home"]
     assert "plan:approach" in cmds[i + 4:]

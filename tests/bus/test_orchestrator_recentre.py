@@ -6,8 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from schemas import (CameraIntrinsics, Detection, DetectionSet, FrameRequest, Header, InstanceMask, PlanRequest,
-                     TargetsRequest)
+from schemas import CameraIntrinsics, Detection, DetectionSet, FrameRequest, Header, InstanceMask, PlanRequest
 from services.common.fakebus import FakeBus, FakeNetwork
 from services.orchestrator import decisions
 from services.integration.scripted import Script, ScriptedPeers, make_target
@@ -174,21 +173,8 @@ class PalmCell:
         return [m for _, m in self.peers.log if isinstance(m, PlanRequest) and m.kind == kind]
 
 
-def test_recentre_plan_and_ingestion_carry_the_image_correction(tmp_path):
-    cell = PalmCell(tmp_path, [detection(CX + 30, CY - 20)])
-    summary = cell.run()
-    (att,) = summary.attempts
-    assert att.outcome == "picked", att.reason
-    assert att.scores["recentre_detection"] == 2 and att.scores["recentre"] == 2
-    expected = cell.goal[:3, 3] + cell.goal[:3, :3] @ [30 * 0.085 / FX, -20 * 0.085 / FY, 0.0]
-    (recentre,) = cell.plans("recentre")
-    (ingestion,) = cell.plans("ingestion")
-    np.testing.assert_allclose(recentre.T_base_goal[:3, 3], expected, atol=1e-9)
-    np.testing.assert_allclose(ingestion.T_base_goal[:3, 3], expected, atol=1e-9)
-    # the twin renders the palm view from the arm's true pose: no pose is imposed on it
-    assert cell.requests and all(r.camera_id == "palm" and r.T_base_camera is None for r in cell.requests)
-    # the image path answered: the pose service was not asked for palm targets
-    assert not any(isinstance(m, TargetsRequest) and m.camera_id == "palm" for _, m in cell.peers.log)
+# The correction carried into the re-centre plan and the ingestion, and looked at again from the
+# new pose: tests/bus/test_orchestrator_recentre_servo.py (a palm view that follows the tube).
 
 
 def test_no_berry_in_the_palm_image_ingests_from_the_first_pose(tmp_path):

@@ -14,6 +14,7 @@ from services.orchestrator.records import RunStore
 from services.orchestrator.report import build_report, format_table, write_chart
 from services.orchestrator.scoring import (BLACKBERRY_SUBTASKS, THESIS_GRID, Trial, cell_label, score_table,
                                            tables_by_cell, wilson_interval)
+from tests.support.crops import crops_with
 
 
 def wilson_by_formula(k: int, n: int, z: float = 1.959963984540054):
@@ -177,7 +178,10 @@ def test_chart_without_graded_view(tmp_path):
     assert write_chart(tmp_path / "c.png", overall, None, ["detection", "pose"]).stat().st_size > 1000
 
 
-def test_cli_bench_dry_run_then_runs_and_report(tmp_path, capsys):
+def test_cli_bench_dry_run_then_runs_and_report(tmp_path, capsys, monkeypatch):
+    # The shipped settings, with crop profiles that do not pause before a retry: the scripted
+    # trials retry four times, and the 0.5 s pauses only cost wall time here.
+    monkeypatch.setenv("HARVEST_CROPS_DIR", str(crops_with(tmp_path / "crops", retry_backoff_s=0.0)))
     assert main(["bench", "--runner", "scripted", "--trials", "20", "--data-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "dry run on scripted peers" in out and "thesis Table 8.1" in out

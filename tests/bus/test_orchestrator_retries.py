@@ -3,23 +3,32 @@ real orchestrator on the fake bus against scripted peers."""
 
 from __future__ import annotations
 
+import time
+
 from schemas import ExecuteRequest, GripperCommand, PlanRequest
 from services.orchestrator.scoring import NOT_PERFORMED
 from services.common.fakebus import FakeBus, FakeNetwork
 from services.integration.scripted import Script, ScriptedPeers, make_target
 from services.orchestrator.service import Orchestrator, RunRequest
 from services.orchestrator.settings import OrchestratorSettings
+from tests.support.crops import crops_with
+
+#: The pause before a retry (s) in the test that times it; the other tests pause none: what a run
+#: commands does not depend on it, and the shipped 0.5 s only costs wall time.
+RETRY_BACKOFF_S = 0.1
 
 
 class Cell:
     """An orchestrator with scripted peers; ``fail_first(kind, n)`` stops the first ``n``
     executions of plan ``kind`` short of their last waypoint."""
 
-    def __init__(self, tmp_path, script: Script, closed_loop: bool = True):
+    def __init__(self, tmp_path, script: Script, closed_loop: bool = True, retry_backoff_s: float = 0.0):
         self.net = FakeNetwork()
         self.script = script
         self.peers = ScriptedPeers(self.net, script)
-        self.settings = OrchestratorSettings(robot="test", data_dir=tmp_path, palm_camera=None, closed_loop=closed_loop)
+        crops = crops_with(tmp_path / "crops", retry_backoff_s=retry_backoff_s)
+        self.settings = OrchestratorSettings(robot="test", data_dir=tmp_path, palm_camera=None, closed_loop=closed_loop,
+                                             crops_dir=crops)
         self.orch = Orchestrator(FakeBus(self.net, "test", "orchestrator"), self.settings).start()
 
     def fail_first(self, kind: str, n: int, reached: int = 3) -> None:
@@ -83,14 +92,21 @@ def test_a_failed_ingestion_is_retried_from_a_new_approach_and_the_berry_picked(
     assert [t["outcome"] for t in status["targets"]] == ["failed", "picked"]
 
 
-def test_retries_stop_at_the_configured_count(tmp_path):
+def test_retries_stop_at_the_configured_count_each_after_the_pause(tmp_path):
     cell = Cell(tmp_path, Script(targets=[make_target("b1", [0.2, 0.0, 0.3])],
-                                 gripper_faults={"inflate": "no_pressure_rise"}))
+                                 gripper_faults={"inflate": "no_pressure_rise"}), retry_backoff_s=RETRY_BACKOFF_S)
+    seen: list[tuple[str, float]] = []
+    for what in ("execute:home", "targets"):
+        cell.script.hooks[what] = lambda what=what: seen.append((what, time.monotonic()))
     summary = cell.run()
     assert [a.target_id for a in summary.attempts] == ["b1", "b1-retry1", "b1-retry2"]  # 2 retries (profile)
     retries = [s for s in cell.orch.store.steps(summary.run_id) if s["step"] == "retry"]
     assert len(retries) == 3 and "no retry left" in retries[-1]["detail"]
     assert all(a.outcome == "failed" and a.reason.startswith("grab") for a in summary.attempts)
+    # Each retry looks at the target afresh only after the profile's pause behind the arm's home.
+    gaps = [t - seen[i - 1][1] for i, (what, t) in enumerate(seen) if what == "targets" and i
+            and seen[i - 1][0] == "execute:home"]
+    assert len(gaps) == 2 and min(gaps) >= RETRY_BACKOFF_S, gaps
 
 
 def test_a_failed_approach_is_not_retried(tmp_path):

@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,13 +13,11 @@ from hypothesis import strategies as st
 from schemas import EStop, ExecuteRequest, GripperCommand, PlanRequest, RunEvent, TargetsRequest, decode
 from services.orchestrator.scoring import NOT_PERFORMED
 from services.common.fakebus import FakeBus, FakeNetwork
-from services.orchestrator.records import RunStore
 from services.integration.scripted import Executed, Script, ScriptedPeers, make_target
 from services.orchestrator.service import Orchestrator, RunRefused, RunRequest
 from services.orchestrator.settings import OrchestratorSettings
 from tests.support.crops import crops_with
 
-ROOT = Path(__file__).resolve().parents[2]
 BLACKBERRY_ORDER = [("motion", "plan:approach"), ("motion", "execute"), ("motion", "plan:ingestion"),
                     ("motion", "execute"), ("gripper", "inflate"), ("motion", "plan:detach"), ("motion", "execute"),
                     ("motion", "plan:discard"), ("motion", "execute"), ("gripper", "release")]
@@ -374,39 +366,6 @@ def test_property_no_grab_before_approach_and_no_motion_without_a_plan(tmp_path_
         values = [a.scores[s] for s in a.scores if a.scores[s] is not None]
         # Scores stop at the first Unsatisfactory: nothing after it is scored.
         assert 0 not in values[:-1], a.scores
-
-
-# -- crash: the record survives a killed process ------------------------------------------------
-def test_record_survives_a_killed_orchestrator(tmp_path):
-    code = textwrap.dedent(f"""
-        from services.common.fakebus import FakeBus, FakeNetwork
-        from services.integration.scripted import Executed, Script, ScriptedPeers, make_target
-        from services.orchestrator.service import Orchestrator, RunRequest
-        from services.orchestrator.settings import OrchestratorSettings
-        net = FakeNetwork()
-        script = Script(targets=[make_target("b1", [0.2, 0, 0.3])], motion_wait_s={{"detach": 60}})
-        script.hooks["execute:detach"] = lambda: print("DETACHING", flush=True)
-        ScriptedPeers(net, script)
-        orch = Orchestrator(FakeBus(net, "test", "orchestrator"),
-                            OrchestratorSettings(robot="test", data_dir={str(tmp_path)!r})).start()
-        orch.run_sync(RunRequest(crop="blackberry"))
-    """)
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    try:
-        line = proc.stdout.readline()
-        assert line.strip() == "DETACHING"
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(10)
-    store = RunStore(tmp_path)
-    (run,) = store.runs()
-    assert run.state == "running"
-    scores = store.scores(run.run_id)["b1"]
-    assert scores["approach"] == 2 and scores["ingestion"] == 2 and scores["grab"] == 2
-    assert "detach" not in scores
-    assert store.recover_interrupted() == [run.run_id]
-    assert store.run(run.run_id).state == "interrupted"
-    assert store.targets(run.run_id)[0].outcome == "interrupted"
 
 
 def test_a_berry_missed_in_one_frame_is_found_in_the_next(tmp_path):

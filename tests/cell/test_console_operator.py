@@ -37,7 +37,8 @@ from services.integration.demo import _free_port, demo_env
 from services.motion.robot import load_robot
 from tests.support.browser import (CHROMIUM, CHROMIUM_ARGS, REPO, ArmMotion, keep_screenshot, private_cell,
                                    require_browser, run_until_the_arm_moves, sync_playwright)
-from tests.support.console_timing import JointStateLog, StopBracket, TruthWatch, stop_bracket, summary
+from tests.support.console_timing import (JointStateLog, StopBracket, TruthWatch, leg_table, page_instants,
+                                          stop_bracket, stop_legs, summary)
 
 try:
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
@@ -212,17 +213,24 @@ WATCH_ARM = """() => {
                         if (m === "stopping" && window.__armStoppingAt === null) window.__armStoppingAt = Date.now();
                         if (m === "stopped" && window.__armStoppedAt === null) {
                           window.__armStoppedAt = Date.now();
-                          window.__armStoppedStamps = [node.dataset.stampNs, node.dataset.sentNs]; } };
+                          const d = node.dataset;
+                          window.__armStoppedStamps = { stamp_ns: d.stampNs, received_ns: d.receivedNs,
+                            sent_ns: d.sentNs, arrived_ms: d.arrivedMs, dom_ms: performance.timeOrigin + performance.now(),
+                            painted_ms: null };
+                          // The frame that shows it: the next animation frame after the change.
+                          requestAnimationFrame(() => {
+                            window.__armStoppedStamps.painted_ms = performance.timeOrigin + performance.now(); }); } };
   new MutationObserver(check).observe(node, { attributes: true, childList: true, characterData: true, subtree: true });
   return node.dataset.motion;
 }"""
 
 
-def estop_mid_motion(cell) -> tuple[StopBracket, float, float | None, float | None] | str:
+def estop_mid_motion(cell) -> tuple[StopBracket, float, float | None, float | None, dict[str, float]] | str:
     """With the arm moving (its motion started from the page), Escape, and time the page against
     the truth: (the truth's stop bracket, the page's "stopped" and first "stopping" wall times in
-    s, the latter None when the page went straight to stopped, and the stamp of motion's first
-    still joint state after the truth's stop, None if none came), or why this was no mid-motion stop."""
+    s, the latter None when the page went straight to stopped, the stamp of motion's first still
+    joint state after the truth's stop, None if none came, and the stop's legs from the truth to
+    the page, :func:`~tests.support.console_timing.stop_legs`), or why this was no mid-motion stop."""
     page = cell.page
     try:
         page.wait_for_selector('#arm-state[data-motion="moving"]', timeout=30_000)
@@ -242,18 +250,17 @@ def estop_mid_motion(cell) -> tuple[StopBracket, float, float | None, float | No
         time.sleep(0.2)  # a few still answers after the page's stop
     stopping_ms = page.evaluate("window.__armStoppingAt")
     bracket = stop_bracket(watch.samples, t_key)
-    stamp_ns, sent_ns = page.evaluate("window.__armStoppedStamps")
-    if stamp_ns and sent_ns:  # where the time went: motion -> console push -> page
-        stopped_ms = page.evaluate("window.__armStoppedAt")
-        cell.say(f"stop seen: motion stamp to console push {(int(sent_ns) - int(stamp_ns)) / 1e6:.0f} ms, push to "
-                 f"page {stopped_ms - int(sent_ns) / 1e6:.0f} ms")
+    instants = page_instants(page.evaluate("window.__armStoppedStamps"))
     if shown != "moving":
         return f"the page showed the arm {shown!r}, not moving, when Escape was pressed"
     if isinstance(bracket, str):
         return f"{bracket} ({len(watch.samples)} answers, {watch.failures} unanswered)"
     stopped_s = page.evaluate("window.__armStoppedAt") / 1000.0
     stopping_s = None if stopping_ms is None else stopping_ms / 1000.0
-    return bracket, stopped_s, stopping_s, cell.joint_log.first_still_after(bracket.moving_s)
+    instants["truth_still"] = bracket.still_s
+    legs = stop_legs(instants)
+    cell.say("stop's legs (ms): " + ", ".join(f"{k.split(' -> ')[-1]} {1e3 * v:.0f}" for k, v in legs.items()))
+    return bracket, stopped_s, stopping_s, cell.joint_log.first_still_after(bracket.moving_s), legs
 
 
 def clear_estop(page) -> None:
@@ -285,7 +292,7 @@ def test_keyboard_estop_mid_run_shows_the_arm_stopped_at_once_then_home_and_hist
     if isinstance(timed, str):
         cell.say(f"NOTE: this e-stop is not timed: {timed}")
     else:
-        bracket, page_stopped_s, _, _ = timed
+        bracket, page_stopped_s, _, _, _ = timed
         cell.say(f"arm stopped (truth) between answers {1e3 * (bracket.still_s - bracket.moving_s):.0f} ms apart; "
                  f"the page said stopped {1e3 * (page_stopped_s - bracket.still_s):.0f} ms after the first still one")
     assert not cell.truth().arm_moving
@@ -335,6 +342,7 @@ def test_the_page_says_stopped_soon_after_the_arm_and_never_before_over_repeated
     resolution_s: list[float] = []
     stopping_seen = 0
     skipped: list[str] = []
+    legs_per_stop: list[dict[str, float]] = []
     try:
         for _ in range(ESTOP_TRIES):
             if len(lags_s) >= N_ESTOPS:
@@ -350,7 +358,8 @@ def test_the_page_says_stopped_soon_after_the_arm_and_never_before_over_repeated
             if isinstance(timed, str):
                 skipped.append(timed)
             else:
-                bracket, page_stopped_s, page_stopping_s, motion_stopped_s = timed
+                bracket, page_stopped_s, page_stopping_s, motion_stopped_s, legs = timed
+                legs_per_stop.append(legs)
                 lags_s.append(page_stopped_s - bracket.still_s)
                 if motion_stopped_s is not None:
                     motion_lags_s.append(motion_stopped_s - bracket.still_s)
@@ -369,6 +378,7 @@ def test_the_page_says_stopped_soon_after_the_arm_and_never_before_over_repeated
              f"{1e3 * float(np.median(resolution_s)):.0f} ms apart, median); 'stopping' shown first in "
              f"{stopping_seen} of {s['n']}; all lags (ms): {[round(1e3 * v) for v in lags_s]}; of which motion's "
              f"still joint state (ms): {[round(1e3 * v) for v in motion_lags_s]}; skipped: {skipped}")
+    cell.say("where the time went, per leg:\n" + leg_table(legs_per_stop))
     assert max(early) < 0, f"the page said stopped while the arm still moved (by {1e3 * max(early):.0f} ms)"
     within = sum(lag <= ARM_STOPPED_WITHIN_S for lag in lags_s)
     cell.say(f"{within} of {len(lags_s)} within the acceptance's {1e3 * ARM_STOPPED_WITHIN_S:.0f} ms")

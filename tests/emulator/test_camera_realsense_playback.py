@@ -23,8 +23,11 @@ N_FRAMES = 8
 COLOR_COEFFS = [0.1, -0.05, 0.001, 0.002, 0.01]
 COLOR_FX_PX = 60.0
 DEPTH_FX_PX = 50.0
-#: Seconds the driver waits for a frame: short, so the end of a recording shows quickly.
-GRAB_TIMEOUT_S = 1.0
+#: Seconds the driver waits for a frame. The end of a recording shows within the driver's 50 ms
+#: poll of the playback status whatever this is, so this only bounds a stall; it is generous
+#: because on a loaded machine (a parallel run beside the cell tests) the first frame after the
+#: loop's restart of the playback can take longer than the 1 s this once was.
+GRAB_TIMEOUT_S = 10.0
 
 
 def _intrinsics(fx: float, model, coeffs: list[float]):

@@ -226,3 +226,28 @@ def test_common_imports_no_service():
     bad = sorted(f"{name} -> {dep}" for name, deps in _graph().items() if name.startswith("services.") and _package(name) == "common"
                  for dep in deps if dep.startswith("services.") and _package(dep) in ABOVE_COMMON)
     assert not bad, "services.common imports a service package:\n" + "\n".join(bad)
+
+
+def _top_imports(tree: ast.Module) -> set[str]:
+    """Every module name a source imports, as written (absolute imports only: tests use no others)."""
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
+    return out
+
+
+def test_tests_import_neither_bench_nor_each_other():
+    """Shared test code lives in tests/support; what a test checks of a benchmark lives in the
+    installed integration layer (services.integration), never in the uninstalled bench/ folder."""
+    bad = []
+    for path in sorted((ROOT / "tests").rglob("test_*.py")):
+        names = _top_imports(ast.parse(path.read_text(), filename=str(path)))
+        wrong = sorted(n for n in names if n == "bench" or n.startswith("bench.")
+                       or (n.startswith("tests.") and not n.startswith("tests.support")))
+        if wrong:
+            bad.append(f"{path.relative_to(ROOT)}: {', '.join(wrong)}")
+    assert not bad, "; ".join(bad)

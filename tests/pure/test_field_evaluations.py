@@ -9,8 +9,8 @@ import argparse
 import numpy as np
 import pytest
 
-from bench import calibration as calibration_bench
-from bench import ik as ik_bench
+from services.integration import calibration_bench
+from services.integration import ik_bench
 from services.integration import pose_eval
 from services.integration.cli import register
 from services.twin.errors import load_profile
@@ -87,10 +87,11 @@ def test_eval_pose_cli_refuses_a_bad_profile(results, tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def robot_and_board():
+    from services.common.paths import shipped
     from services.motion import DEFAULT_ROBOT, load_robot
     from services.operator.charuco import load_board
 
-    return load_robot(calibration_bench.ROOT / DEFAULT_ROBOT), load_board("hand-eye")
+    return load_robot(shipped(DEFAULT_ROBOT)), load_board("hand-eye")
 
 
 def test_hand_eye_field_arm_error_makes_the_calibration_worse(robot_and_board, ideal, field):
@@ -119,7 +120,7 @@ def test_calibration_bench_refuses_an_unknown_profile(results, capsys):
 # -- IK ------------------------------------------------------------------------------------------
 
 def test_ik_landing_error_is_larger_on_the_field_profile(ideal, field):
-    robot = ik_bench.load_robot(ik_bench.ROOT / "deploy" / "robots" / "mycobot_pro_320.yaml")
+    robot = ik_bench.load_robot(ik_bench.shipped(ik_bench.DEFAULT_ROBOT))
     targets = ik_bench.make_targets(robot, 40, seed=5)
     a = ik_bench.landing_errors(robot, targets, ideal, seed=5)
     b = ik_bench.landing_errors(robot, targets, field, seed=5)

@@ -14,6 +14,7 @@ from services.integration.scripted import make_target
 from services.orchestrator.chain import NOT_PERFORMED
 from services.orchestrator.sequence import SEQUENCES, SequenceViolation, Step, TargetChain
 
+from tests.support.fuzz import examples
 from tests.support.sequence_driver import H, T, ChainMachine, command, finish_step, ok_plan, run_motion  # noqa: F401
 
 
@@ -172,5 +173,6 @@ def test_subtasks_follow_spec_order():
     assert seq.subtasks_for("flower") == ("detection", "pose", "approach", "ingestion", "cut", "dispose", "release")
 
 
-ChainMachine.TestCase.settings = hsettings(max_examples=60, stateful_step_count=40, deadline=None)
+ChainMachine.TestCase.settings = hsettings(max_examples=examples(fast=30, full=60), stateful_step_count=40,
+                                           deadline=None)
 TestChainProperty = ChainMachine.TestCase

@@ -27,14 +27,19 @@ from schemas import (
     same_message,
 )
 from schemas.codec import MAGIC
+from tests.support.fuzz import examples
 from tests.support.schema_strategies import model
 
 ALL_SCHEMAS = sorted(registry().items())
 
 
+#: Random messages of each schema round-tripped (the heaviest schemas draw about 30 ms each).
+ROUND_TRIPS = examples(fast=10, full=25)
+
+
 @pytest.mark.parametrize("name,cls", ALL_SCHEMAS, ids=[n for n, _ in ALL_SCHEMAS])
 def test_every_schema_round_trips(name, cls):
-    @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
+    @settings(max_examples=ROUND_TRIPS, deadline=None, suppress_health_check=list(HealthCheck))
     @given(model(cls))
     def check(msg):
         data = encode(msg)

@@ -20,13 +20,14 @@ def test_dataset_command_writes_labels_poses_and_is_reproducible(tmp_path):
     import cv2
 
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    assert main(["dataset", str(a), "--scene", "bush", "--n", "3", "--seed", "7", "--val-fraction", "0.34"]) == 0
-    assert main(["dataset", str(b), "--scene", "bush", "--n", "3", "--seed", "7", "--val-fraction", "0.34"]) == 0
-    assert main(["dataset", str(c), "--scene", "bush", "--n", "3", "--seed", "8", "--val-fraction", "0.34"]) == 0
+    # Two frames (one train, one val) per dataset: each is a full 1280x720 render of the bush.
+    assert main(["dataset", str(a), "--scene", "bush", "--n", "2", "--seed", "7", "--val-fraction", "0.5"]) == 0
+    assert main(["dataset", str(b), "--scene", "bush", "--n", "2", "--seed", "7", "--val-fraction", "0.5"]) == 0
+    assert main(["dataset", str(c), "--scene", "bush", "--n", "2", "--seed", "8", "--val-fraction", "0.5"]) == 0
     assert digest(a) == digest(b)
-    assert digest(a) != digest(c)
+    assert digest(a).keys() == digest(c).keys() and digest(a) != digest(c)
     meta = json.loads((a / "poses.json").read_text())
-    assert meta["summary"]["train"] == 2 and meta["summary"]["val"] == 1
+    assert meta["summary"]["train"] == 1 and meta["summary"]["val"] == 1
     assert "names:\n  0: blackberry" in (a / "data.yaml").read_text()
     for rec in meta["frames"]:
         rgb = cv2.imread(str(a / rec["image"]))

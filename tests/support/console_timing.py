@@ -95,3 +95,48 @@ def summary(values_s: list[float]) -> dict:
     v = np.asarray(values_s, dtype=float) * 1e3
     return {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)), "max_ms": float(v.max()),
             "n": int(v.size)}
+
+
+#: The legs of a stop's way from the arm to the page, in order: (name, from, to), where from and
+#: to name instants (wall-clock s) of :func:`stop_legs`'s ``instants``.
+LEGS = (
+    ("truth still -> motion publishes its still state (stamp)", "truth_still", "published"),
+    ("published -> the console receives it", "published", "received"),
+    ("console receives -> pushed on the WebSocket", "received", "sent"),
+    ("pushed -> the page's handler runs", "sent", "arrived"),
+    ("handler -> DOM attribute set (the test's 'stopped')", "arrived", "dom"),
+    ("DOM set -> next animation frame (painted)", "dom", "painted"),
+    ("total: truth still -> page 'stopped'", "truth_still", "dom"),
+)
+
+
+def page_instants(stamps: dict) -> dict[str, float]:
+    """The page's record of the state that said "stopped" (``stamp_ns`` motion's header,
+    ``received_ns`` the console's receipt, ``sent_ns`` its push, ``arrived_ms`` the page's handler,
+    ``dom_ms`` the attribute change, ``painted_ms`` the next animation frame; strings or numbers,
+    missing ones empty) as wall-clock seconds by instant name (those present only)."""
+    scale = {"stamp_ns": ("published", 1e-9), "received_ns": ("received", 1e-9), "sent_ns": ("sent", 1e-9),
+             "arrived_ms": ("arrived", 1e-3), "dom_ms": ("dom", 1e-3), "painted_ms": ("painted", 1e-3)}
+    out = {}
+    for key, (name, unit_s) in scale.items():
+        value = (stamps or {}).get(key)
+        if value not in (None, ""):
+            out[name] = float(value) * unit_s
+    return out
+
+
+def stop_legs(instants: dict[str, float]) -> dict[str, float]:
+    """Each leg of :data:`LEGS` (s) whose two instants (wall-clock s by name) are known."""
+    return {name: instants[b] - instants[a] for name, a, b in LEGS if a in instants and b in instants}
+
+
+def leg_table(stops: list[dict[str, float]]) -> str:
+    """A markdown table, one row per leg of :data:`LEGS`: median, p95 and max (ms) and n over
+    ``stops`` (each :func:`stop_legs`'s result)."""
+    rows = ["| leg | median ms | p95 ms | max ms | n |", "|---|---|---|---|---|"]
+    for name, _, _ in LEGS:
+        values = [s[name] for s in stops if name in s]
+        if values:
+            s = summary(values)
+            rows.append(f"| {name} | {s['median_ms']:.0f} | {s['p95_ms']:.0f} | {s['max_ms']:.0f} | {s['n']} |")
+    return "\n".join(rows)

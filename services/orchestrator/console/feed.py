@@ -122,6 +122,7 @@ class ConsoleFeed:
         self._lock = threading.Lock()
         self._started = False
         self._joints: collections.deque[tuple[float, JointState]] = collections.deque(maxlen=JOINT_HISTORY)
+        self._joint_received_ns = 0  # wall clock (ns) when the newest joint state arrived
         self._gripper: tuple[float, GripperState] | None = None
         self._detections: dict[str, collections.OrderedDict[str, DetectionSet]] = {c: collections.OrderedDict()
                                                                                    for c in self.cameras}
@@ -159,6 +160,7 @@ class ConsoleFeed:
     # -- callbacks (store only) ------------------------------------------------------------------
     def _on_joints(self, msg: JointState) -> None:
         before = self._joints[-1][1] if self._joints else None
+        self._joint_received_ns = time.time_ns()
         self._joints.append((time.monotonic(), msg))
         changed = before is None or arm_motion(before.moving, before.estopped) != arm_motion(msg.moving, msg.estopped)
         for listener in list(self.motion_listeners) if changed else []:
@@ -192,7 +194,13 @@ class ConsoleFeed:
 
     # -- views -----------------------------------------------------------------------------------
     def arm(self) -> dict | None:
-        return arm_summary(list(self._joints), time.monotonic())
+        """The arm's summary (:func:`arm_summary`) with ``received_ns``: the wall clock (ns) when
+        the newest joint state reached the console (a viewer can tell the bus's share of its age)."""
+        received_ns = self._joint_received_ns
+        summary = arm_summary(list(self._joints), time.monotonic())
+        if summary is not None:
+            summary["received_ns"] = received_ns
+        return summary
 
     def last_joint_state(self) -> JointState | None:
         """The newest joint state the motion service published (None before the first)."""

@@ -6,10 +6,15 @@ The server pushes, as they happen:
   by the picture's JPEG (binary), once per frame the vision service processed: the feed wakes on
   each detection set (vision publishes one per frame, just before that frame is its latest) and
   asks for the latest frame, so the page follows the camera at vision's own rate;
+  no picture goes out while the arm is stopping (the e-stop latched, motion has not yet seen it
+  at rest), for at most ``STOP_PICTURE_PAUSE_S`` a stop, so the arm's "stopped" never waits
+  behind a picture;
 - ``{"type": "no-frame", camera, reason}`` when vision has no picture (sent when the reason changes);
 - ``{"type": "arm", arm, gripper, view, sent_ns}`` (``sent_ns``: wall-clock ns when it left, so
-  the page can tell the arm state's age on arrival) on every joint state (at most every
-  ``STATE_MIN_INTERVAL_S``, except one that changes the arm's motion: that goes at once), so the
+  the page can tell the arm state's age on arrival; ``arm.received_ns``: when the console got the
+  joint state) on every joint state (at most every
+  ``STATE_MIN_INTERVAL_S``, except one that changes the arm's motion: that goes at once; built
+  and stamped once the socket is free, so it is the newest state when it leaves), so the
   page shows the arm stopped as soon as the motion service says so, and on gripper states alone
   at most every ``GRIPPER_PUSH_S``.
 
@@ -35,6 +40,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from services.orchestrator.console.feed import ConsoleFeed, FrameUnavailable
+from services.orchestrator.console.status import arm_motion
 
 log = logging.getLogger("harvest.orchestrator.console")
 
@@ -68,6 +74,14 @@ STATE_MIN_INTERVAL_S = 0.02
 GRIPPER_PUSH_S = 0.1
 #: A state message goes out at least this often (s), so the page can tell a live link from a dead one.
 STATE_HEARTBEAT_S = 0.5
+#: While the arm is stopping (the e-stop latched, motion has not yet seen it at rest) the channel
+#: sends no picture, for at most this long (s) per stop: motion's rest verdict takes a 25-50 ms
+#: window and two reads (40-100 ms in the simulated cell, BENCHMARKS.md), and the page's
+#: "stopped" must not wait behind a picture's render (decode, overlays, encode: the console's
+#: own CPU and GIL), its send, or its decode and paint on the page. Half the page's 1 s stale
+#: limit, so a stop alone never greys the picture; an arm that does not come to rest (its link
+#: down) gets its pictures back after it.
+STOP_PICTURE_PAUSE_S = 0.5
 #: WebSocket close code for a missing or spent ticket (policy violation, RFC 6455 7.4.1).
 CLOSE_POLICY = 1008
 
@@ -129,6 +143,8 @@ class _Session:
         self.acks = False  # the page acknowledges pictures (from its first ack on)
         self.unacked = 0  # pictures sent since the page's last ack
         self.frame_acked = asyncio.Event()
+        self.frame_motion_wake = asyncio.Event()  # the arm's motion changed (the frame loop's own)
+        self.stop_paused = False  # this stop's pause of the pictures has been served
 
     def _set(self, event: asyncio.Event) -> None:
         try:
@@ -148,6 +164,31 @@ class _Session:
 
     def _on_motion_change(self) -> None:
         self._set(self.motion_wake)
+        self._set(self.frame_motion_wake)
+
+    def _arm_stopping(self) -> bool:
+        state = self.feed.last_joint_state()
+        return state is not None and arm_motion(state.moving, state.estopped) == "stopping"
+
+    async def _wait_out_a_stop(self) -> bool:
+        """While the arm is stopping, hold the pictures until motion says it stopped (or anything
+        else), at most ``STOP_PICTURE_PAUSE_S`` per stop. True when it held them."""
+        if not self._arm_stopping():
+            self.stop_paused = False
+            return False
+        if self.stop_paused:
+            return False  # this stop's pause is spent: the pictures flow again
+        self.stop_paused = True
+        deadline = time.monotonic() + STOP_PICTURE_PAUSE_S
+        while self._arm_stopping() and (left := deadline - time.monotonic()) > 0:
+            self.frame_motion_wake.clear()  # no await since the check: a change cannot slip by
+            try:
+                await asyncio.wait_for(self.frame_motion_wake.wait(), left)
+            except asyncio.TimeoutError:
+                break
+        if not self._arm_stopping():
+            self.stop_paused = False
+        return True
 
     async def serve(self) -> None:
         self.feed.detection_listeners.append(self._on_detections)
@@ -201,6 +242,9 @@ class _Session:
             except asyncio.TimeoutError:
                 announced = False  # the fallback poll: nothing announced, so no retry either
             self.frame_wake.clear()
+            if await self._wait_out_a_stop():
+                self.frame_wake.set()  # the newest picture now, without waiting for the next one
+                continue
             camera = self.camera
             try:
                 pic = await run_in_threadpool(self.feed.picture, camera, LIVE_CACHE_S)
@@ -220,6 +264,9 @@ class _Session:
                 last_reason = ""
                 self.on_problem(camera, "")
             if pic.frame_id == last_id:
+                continue
+            if self._arm_stopping() and not self.stop_paused:
+                self.frame_wake.set()  # the arm began stopping during the render: its state goes first
                 continue
             last_id = pic.frame_id
             age_s = (time.time_ns() - pic.stamp_ns) / 1e9 if pic.stamp_ns else None
@@ -249,9 +296,10 @@ class _Session:
             self.state_wake.clear()
             self.joint_wake.clear()
             self.motion_wake.clear()
-            msg = {"type": "arm", "arm": self.feed.arm(), "gripper": self.feed.gripper(), **self.state_view(),
-                   "sent_ns": time.time_ns()}
-            await self._send(json.dumps(msg))
+            async with self.send_lock:  # built once the socket is free: the newest state, stamped as it leaves
+                msg = {"type": "arm", "arm": self.feed.arm(), "gripper": self.feed.gripper(), **self.state_view(),
+                       "sent_ns": time.time_ns()}
+                await self.ws.send_text(json.dumps(msg))
             try:  # paced, but the arm's change of motion (its stop) goes at once
                 await asyncio.wait_for(self.motion_wake.wait(), STATE_MIN_INTERVAL_S)
             except asyncio.TimeoutError:

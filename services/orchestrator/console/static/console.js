@@ -23,6 +23,7 @@ const ui = {
   camerasLoaded: false, frameUrl: null, chartUrl: null, tokenAsked: false,
   status: null, live: null, liveOpen: false, pendingMeta: null, frameAt: 0, frameAge: null, noFrame: "",
   framesShown: 0, frameIds: new Set(), viewRun: null, lastLog: 0, interruptedShown: null, startedAt: null,
+  jointsKey: "", drawn: {},
 };
 
 function headers(extra) {
@@ -85,7 +86,18 @@ function fmtTime(ns) {
 }
 
 // -- state: services, e-stop, arm, gripper ---------------------------------------------------
+// The polled parts of the page (services, the run, the history) are rebuilt only when their data
+// changed: each rebuild is style and layout work on the page's one thread, which the arm's state
+// pushed meanwhile would wait behind.
+function changed(part, data) {
+  const key = JSON.stringify(data);
+  if (ui.drawn[part] === key) return false;
+  ui.drawn[part] = key;
+  return true;
+}
+
 function renderServices(health) {
+  if (!changed("services", [health.required, health.alive])) return;
   const ul = $("services");
   ul.replaceChildren();
   const names = new Set([...(health.required || []), ...(health.alive || [])]);
@@ -124,13 +136,14 @@ function renderEstop(estop, heldBy) {
 // motion in flight.
 const ARM_LABELS = { moving: "Arm moving", stopping: "Arm stopping: e-stop latched, STOP sent, not yet at rest",
                      stopped: "Arm stopped" };
-function renderArm(arm, view) {
+function renderArm(arm, view, arrivedMs) {
   const p = $("arm-state");
   const tbody = $("joints").tBodies[0];
   if (!arm) {
     setText("arm-state", "No joint states yet.", "arm-state");
     p.dataset.still = "";
     tbody.replaceChildren();
+    ui.jointsKey = "";
     return;
   }
   const motion = arm.motion || (arm.moving ? (arm.estopped ? "stopping" : "moving") : "stopped");
@@ -144,13 +157,27 @@ function renderArm(arm, view) {
   p.dataset.estopped = String(!!arm.estopped);
   p.dataset.stampNs = String(arm.stamp_ns || "");  // when motion published it (wall clock)
   p.dataset.sentNs = String((view && view.sent_ns) || "");  // when the console pushed it
+  p.dataset.receivedNs = String(arm.received_ns || "");  // when the console got it from motion
+  p.dataset.arrivedMs = arrivedMs ? arrivedMs.toFixed(1) : "";  // when the page's handler began
   // The pinned bar says, next to the latched e-stop, whether the arm has actually come to rest.
   const bar = $("estop-arm");
-  bar.hidden = !arm.estopped;
-  bar.textContent = !arm.estopped ? "" : motion === "stopped" ? "Arm stopped (at rest)" : "Arm stopping…";
+  if (bar.hidden !== !arm.estopped) bar.hidden = !arm.estopped;
+  setText("estop-arm", !arm.estopped ? "" : motion === "stopped" ? "Arm stopped (at rest)" : "Arm stopping…");
   bar.dataset.motion = arm.estopped ? motion : "";
   const target = view && view.target_rad;
-  const rows = arm.positions_deg.map((deg, i) => {
+  // The joint table is rebuilt only when what it shows changes: states come at up to 50 Hz, and a
+  // rebuild per state is layout work the page's next state (the arm's "stopped") would wait behind.
+  const key = JSON.stringify([arm.names, arm.positions_deg, target]);
+  if (ui.jointsKey !== key) {
+    ui.jointsKey = key;
+    tbody.replaceChildren(...jointRows(arm, target));
+  }
+  window.dispatchEvent(new CustomEvent("harvest-arm", {
+    detail: { view: view || null, motion, arm: { names: arm.names, positions_deg: arm.positions_deg } } }));
+}
+
+function jointRows(arm, target) {
+  return arm.positions_deg.map((deg, i) => {
     const tr = el("tr");
     const th = el("th", arm.names[i] || `joint ${i + 1}`);
     th.scope = "row";
@@ -159,9 +186,6 @@ function renderArm(arm, view) {
     tr.appendChild(el("td", target && target[i] !== undefined ? (target[i] * 180 / Math.PI).toFixed(1) : "–", "num"));
     return tr;
   });
-  tbody.replaceChildren(...rows);
-  window.dispatchEvent(new CustomEvent("harvest-arm", {
-    detail: { view: view || null, motion, arm: { names: arm.names, positions_deg: arm.positions_deg } } }));
 }
 
 function renderGripper(g) {
@@ -283,6 +307,7 @@ function scoreText(scores) {
 }
 
 function renderRun(run) {
+  if (!changed("run", run)) return;
   setText("run-id", run.run_id);
   setText("run-state", run.state, "state-" + run.state);
   $("run-state").dataset.state = run.state;
@@ -438,7 +463,7 @@ async function connectLive() {
   ui.live = ws;
   ws.onopen = () => { ui.liveOpen = true; setLiveState("open"); };
   ws.onmessage = (ev) => {
-    if (typeof ev.data === "string") onLiveText(JSON.parse(ev.data));
+    if (typeof ev.data === "string") onLiveText(JSON.parse(ev.data), performance.timeOrigin + performance.now());
     else if (ui.pendingMeta) {
       showFrame(ui.pendingMeta, ev.data);
       // Taken: the server sends the next picture only now, so none queue up ahead of an arm state.
@@ -460,14 +485,16 @@ function setLiveState(state, text) {
   n.textContent = text || { open: "live", connecting: "connecting…", closed: "closed" }[state];
 }
 
-function onLiveText(msg) {
+// ``arrivedMs``: wall clock (ms) when the message's handler began, kept on the arm's state so its
+// age on the page can be split into the push's share and the page's own.
+function onLiveText(msg, arrivedMs) {
   if (msg.type === "frame") ui.pendingMeta = msg;
   else if (msg.type === "no-frame") {
     ui.noFrame = msg.reason;
     setText("frame-caption", "No picture: " + msg.reason);
     tickAge();
   } else if (msg.type === "arm") {
-    renderArm(msg.arm, msg);
+    renderArm(msg.arm, msg, arrivedMs);
     renderGripper(msg.gripper);
   }
 }
@@ -586,6 +613,7 @@ async function loadHistory() {
   const res = await apiJson("GET", `console/api/history?include_stopped=${$("include-stopped").checked}`);
   if (!res.ok) return;
   const h = res.data;
+  if (!changed("history", [h, ui.viewRun])) return;
   const stats = $("history-stats").tBodies[0];
   stats.replaceChildren(...h.stats.map((s) => {
     const tr = el("tr");
