@@ -143,9 +143,10 @@ class ScriptedPeers:
         self._record("pose", req)
         self._silent("targets")
         captured_ns = time.time_ns() - int(self.script.image_latency_s * 1e9)
-        with self._lock:
-            then = [items for t, items in self._seen_since if t <= captured_ns][-1]
-        items = then if self.script.image_latency_s > 0 else self.script.targets
+        items = self.script.targets  # a test may set them at any time: with no latency, as they are now
+        if self.script.image_latency_s > 0:
+            with self._lock:
+                items = [seen for t, seen in self._seen_since if t <= captured_ns][-1]
         return TargetSet(header=Header(source="pose", frame_id=f"{req.camera_id}-{next(self._ids)}"),
                          camera_id=req.camera_id, targets=list(items), frame_stamp_ns=captured_ns)
 

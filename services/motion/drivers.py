@@ -104,6 +104,12 @@ class ArmDriver(Protocol):
 
     joint_limits: np.ndarray
     timing: "DriverTiming"
+    #: The newest joint reading (rad; None before the first) and when its read began (s,
+    #: monotonic; -inf before the first).
+    last_reading: np.ndarray | None
+    last_reading_at: float
+    #: When (s, monotonic) the latest frame that may move the arm went out (-inf before the first).
+    last_command_at: float
 
     def power_on(self) -> None: ...
     def power_off(self) -> None: ...

@@ -118,10 +118,9 @@ class MotionHandlers:
         """The arm's newest reading when a plan may start from it without reading the arm again
         (C.settled_reading_holds), else None."""
         d = self.driver
-        reading_at = getattr(d, "last_reading_at", -math.inf)  # its time first: the driver sets the reading before it
-        q = getattr(d, "last_reading", None)
-        last_command_at = getattr(d, "last_command_at", math.inf)  # a driver that does not say: never settled
-        if q is None or not C.settled_reading_holds(reading_at, self._arrived_at, last_command_at, time.monotonic(),
+        reading_at = d.last_reading_at  # its time first: the driver sets the reading before it
+        q = d.last_reading
+        if q is None or not C.settled_reading_holds(reading_at, self._arrived_at, d.last_command_at, time.monotonic(),
                                                     self.settled_max_age_s, self.executing.is_set() or d.estopped):
             return None
         self.plan_starts_shared += 1
@@ -252,7 +251,7 @@ class MotionHandlers:
                                    start_reading=q_start)
             # Every waypoint confirmed: the last reading (the executor's, begun after its last
             # command) shows the arm where it was sent.
-            arrived_at = getattr(self.driver, "last_reading_at", None) if outcome.ok else None
+            arrived_at = self.driver.last_reading_at if outcome.ok else None
         except ArmError as exc:
             log.error("execution of %s failed: %s", rec.plan_id, exc)
             self.target = C.advance_target(self.target, rec, ok=False)

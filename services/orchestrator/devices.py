@@ -93,12 +93,17 @@ class DeviceReports:
 
     def links_down(self) -> list[str]:
         """Why each heard-from device's link is down (or its reports stopped); [] when all are up."""
-        return [why for why, _ in self._down(self._clock_s())]
+        return self.links()[0]
 
     def links_starting(self) -> list[str]:
         """Of :meth:`links_down`, those down only because the device is still starting (its link
         open, its first status not in yet): worth a retry in a moment, unlike a fault."""
-        return [why for why, starting in self._down(self._clock_s()) if starting]
+        return self.links()[1]
+
+    def links(self) -> tuple[list[str], list[str]]:
+        """:meth:`links_down` and :meth:`links_starting` from one look at the reports."""
+        down = self._down(self._clock_s())
+        return [why for why, _ in down], [why for why, starting in down if starting]
 
     def _down(self, now: float) -> list[tuple[str, bool]]:
         out = []

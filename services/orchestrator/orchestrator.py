@@ -151,11 +151,11 @@ class Orchestrator:
         if not self._started:
             raise RuntimeError("call start() first")
         with self._lock:
+            links_down, links_starting = self.devices.links()
             admission.check_admission(
                 request, self.settings, estop_refusal=self.estop.refusal(),
                 missing=[s for s in self.settings.required_services if not self._monitor.is_alive(s)],
-                links_down=self.devices.links_down(), active=self._active,
-                links_starting=self.devices.links_starting())
+                links_down=links_down, active=self._active, links_starting=links_starting)
             run = admission.new_run(request, self.settings)
             self._active = run
             self._runs[run.run_id] = run

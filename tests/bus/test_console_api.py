@@ -26,6 +26,7 @@ from services.orchestrator.http import create_app
 from services.integration.scripted import Script, ScriptedPeers, make_target
 from services.orchestrator.service import Orchestrator
 from services.orchestrator.settings import HttpSettings, OrchestratorSettings
+from tests.support.console_bus import FakeCamera
 
 W, H = 320, 240
 BOX = (100.0, 60.0, 180.0, 160.0)  # x0, y0, x1, y1 in pixels
@@ -403,11 +404,6 @@ def test_the_push_channel_keeps_up_with_a_camera_at_its_rate(cell):
     net, script, peers, orch = cell
     w, h = 1280, 720
     client = TestClient(create_app(orch, HttpSettings()))
-    vision = FakeBus(net, "test", "vision")
-    latest = {"frame": None}
-    vision.serve(vision.keys.frame_latest("d415"), FrameRequest,
-                 lambda req: latest["frame"] or ErrorReply(code="busy", message="no frame yet"))
-    pub = vision.publisher(vision.keys.detections("d415"), DetectionSet)
     intr = CameraIntrinsics(width=w, height=h, fx=900, fy=900, cx=w / 2, cy=h / 2)
     plane = ImagePlane.from_array(np.full((h, w, 3), 120, np.uint8), "jpeg", 90)
     masks, boxes = [], []
@@ -417,40 +413,30 @@ def test_the_push_channel_keeps_up_with_a_camera_at_its_rate(cell):
         full[y0:y0 + 80, x0:x0 + 60] = True
         masks.append(InstanceMask.from_full(full))
         boxes.append(np.array([x0, y0, x0 + 60, y0 + 80], np.float32))
-    published: list[str] = []
-    stop = threading.Event()
 
-    def camera() -> None:
-        seq, next_t = 0, time.monotonic()
-        while not stop.is_set():
-            seq += 1
-            fid = f"d415-{seq}"
-            dets = [Detection(detection_id=f"{fid}-{i}", class_id=0, class_name="blackberry", score=0.9,
-                              box_xyxy=boxes[i], mask=masks[i]) for i in range(4)]
-            pub.put(DetectionSet(header=Header(seq=seq, frame_id=fid), camera_id="d415", image_width=w,
-                                 image_height=h, intrinsics=intr, detections=dets))
-            latest["frame"] = CameraFrame(header=Header(seq=seq, frame_id=fid, source="vision"), camera_id="d415",
-                                          intrinsics=intr, rgb=plane)
-            published.append(fid)
-            next_t += 1.0 / CAMERA_FPS
-            time.sleep(max(0.0, next_t - time.monotonic()))
+    def frame(seq: int) -> tuple[CameraFrame, DetectionSet]:
+        fid = f"d415-{seq}"
+        dets = [Detection(detection_id=f"{fid}-{i}", class_id=0, class_name="blackberry", score=0.9,
+                          box_xyxy=boxes[i], mask=masks[i]) for i in range(4)]
+        return (CameraFrame(header=Header(seq=seq, frame_id=fid, source="vision"), camera_id="d415",
+                            intrinsics=intr, rgb=plane),
+                DetectionSet(header=Header(seq=seq, frame_id=fid), camera_id="d415", image_width=w,
+                             image_height=h, intrinsics=intr, detections=dets))
 
     ticket = client.post("/console/api/live-ticket").json()["ticket"]
-    with client.websocket_connect(f"/console/api/live?ticket={ticket}") as ws:
-        threading.Thread(target=camera, daemon=True).start()
+    with client.websocket_connect(f"/console/api/live?ticket={ticket}") as ws, \
+            FakeCamera(net, frame, CAMERA_FPS) as camera:
+        published = camera.published
         pushed: list[str] = []
-        try:
-            while len(published) < PUSH_WARMUP_FRAMES:
-                ws.receive()
-            first = len(published)
-            t_end = time.monotonic() + PUSH_WINDOW_S
-            while time.monotonic() < t_end:
-                m = ws.receive()
-                if m.get("text") and m["text"].startswith('{"type": "frame"'):
-                    pushed.append(json.loads(m["text"])["frame_id"])
-            window = set(published[first:])
-        finally:
-            stop.set()
+        while len(published) < PUSH_WARMUP_FRAMES:
+            ws.receive()
+        first = len(published)
+        t_end = time.monotonic() + PUSH_WINDOW_S
+        while time.monotonic() < t_end:
+            m = ws.receive()
+            if m.get("text") and m["text"].startswith('{"type": "frame"'):
+                pushed.append(json.loads(m["text"])["frame_id"])
+        window = set(published[first:])
     got = window & set(pushed)
     need = min(PUSH_SHARE * len(window), PUSH_FLOOR_FPS * PUSH_WINDOW_S)
     print(f"push channel: {len(got)} of {len(window)} frames published in {PUSH_WINDOW_S} s")

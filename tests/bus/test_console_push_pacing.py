@@ -6,21 +6,15 @@ of pictures (services.orchestrator.console.live)."""
 from __future__ import annotations
 
 import json
-import threading
 import time
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
-from schemas import (CameraFrame, CameraIntrinsics, Detection, DetectionSet, FrameRequest, Header, ImagePlane,
-                     JointState)
-from services.common.fakebus import FakeBus, FakeNetwork
-from services.integration.scripted import Script, ScriptedPeers, make_target
+from schemas import CameraFrame, CameraIntrinsics, Detection, DetectionSet, Header, ImagePlane, JointState
+from services.common.fakebus import FakeBus
 from services.orchestrator.console.live import FRAME_ACK_WAIT_S, FRAMES_IN_FLIGHT, STATE_MIN_INTERVAL_S
-from services.orchestrator.http import create_app
-from services.orchestrator.service import Orchestrator
-from services.orchestrator.settings import HttpSettings, OrchestratorSettings
+from tests.support.console_bus import FakeCamera, console_app
 
 #: Stops timed: the median of their push delays is judged (one alone is at the machine's mercy).
 N_STOPS = 9
@@ -35,13 +29,8 @@ W, H = 160, 120
 
 @pytest.fixture
 def console(tmp_path):
-    net = FakeNetwork()
-    ScriptedPeers(net, Script(targets=[make_target("b0", [0.2, 0.0, 0.3])]))
-    orch = Orchestrator(FakeBus(net, "test", "orchestrator"), OrchestratorSettings(robot="test", data_dir=tmp_path))
-    orch.start()
-    client = TestClient(create_app(orch, HttpSettings()))
-    yield net, client
-    orch.close()
+    with console_app(tmp_path) as app:
+        yield app
 
 
 def joint_state(moving: bool, estopped: bool) -> JointState:
@@ -95,25 +84,8 @@ def test_a_page_that_acks_has_at_most_two_pictures_in_flight(console):
     is sent about one per ``FRAME_ACK_WAIT_S``, not the camera's 25 fps; acking again, it gets the
     camera's rate back."""
     net, client = console
-    vision = FakeBus(net, "test", "vision")
-    latest: dict = {"frame": None}
-    vision.serve(vision.keys.frame_latest("d415"), FrameRequest, lambda req: latest["frame"])
-    pub = vision.publisher(vision.keys.detections("d415"), DetectionSet)
-    stop = threading.Event()
-
-    def camera() -> None:
-        seq, next_t = 0, time.monotonic()
-        while not stop.is_set():
-            seq += 1
-            f, ds = frame(seq)
-            pub.put(ds)
-            latest["frame"] = f
-            next_t += 1.0 / CAMERA_FPS
-            time.sleep(max(0.0, next_t - time.monotonic()))
-
     ticket = client.post("/console/api/live-ticket").json()["ticket"]
-    with client.websocket_connect(f"/console/api/live?ticket={ticket}") as ws:
-        threading.Thread(target=camera, daemon=True).start()
+    with client.websocket_connect(f"/console/api/live?ticket={ticket}") as ws, FakeCamera(net, frame, CAMERA_FPS):
 
         def pictures_for(seconds: float, ack: bool) -> int:
             n, end = 0, time.monotonic() + seconds
@@ -126,12 +98,9 @@ def test_a_page_that_acks_has_at_most_two_pictures_in_flight(console):
                         ws.send_text(json.dumps({"ack": fid}))
             return n
 
-        try:
-            acked = pictures_for(SILENT_S, ack=True)
-            silent = pictures_for(SILENT_S, ack=False)
-            again = pictures_for(SILENT_S, ack=True)
-        finally:
-            stop.set()
+        acked = pictures_for(SILENT_S, ack=True)
+        silent = pictures_for(SILENT_S, ack=False)
+        again = pictures_for(SILENT_S, ack=True)
     print(f"pictures in {SILENT_S} s: acking {acked}, silent {silent}, acking again {again}")
     # Silent, at most one a FRAME_ACK_WAIT_S (and the window in flight when the acks stopped).
     assert silent <= SILENT_S / FRAME_ACK_WAIT_S + FRAMES_IN_FLIGHT + 1, silent

@@ -10,7 +10,7 @@ from typing import Callable, Iterator
 
 from fastapi.testclient import TestClient
 
-from schemas import CameraFrame, DetectionSet, FrameRequest
+from schemas import CameraFrame, DetectionSet, ErrorReply, FrameRequest
 from services.common.fakebus import FakeBus, FakeNetwork
 from services.integration.scripted import Script, ScriptedPeers, make_target
 from services.orchestrator.http import create_app
@@ -36,7 +36,8 @@ class FakeCamera:
     """Vision's side of the live view on ``net``, from a thread while used as a context manager:
     every ``1 / fps`` s, ``make(seq)`` gives (CameraFrame, DetectionSet) of frame ``seq`` (1, 2,
     ...); the detection set is published, then the frame becomes the one ``frame_latest`` answers
-    with (vision's own order). ``published`` lists the frame ids."""
+    with (vision's own order; before the first, "busy" as vision answers). ``published`` lists the
+    frame ids."""
 
     def __init__(self, net: FakeNetwork, make: Callable[[int], tuple[CameraFrame, DetectionSet]], fps: float,
                  camera: str = "d415"):
@@ -45,7 +46,8 @@ class FakeCamera:
         self._latest: CameraFrame | None = None
         self._stop = threading.Event()
         bus = FakeBus(net, "test", "vision")
-        bus.serve(bus.keys.frame_latest(camera), FrameRequest, lambda req: self._latest)
+        bus.serve(bus.keys.frame_latest(camera), FrameRequest,
+                  lambda req: self._latest or ErrorReply(code="busy", message="no frame yet"))
         self._pub = bus.publisher(bus.keys.detections(camera), DetectionSet)
         self._thread = threading.Thread(target=self._run, name="fake-camera", daemon=True)
 
